@@ -252,7 +252,8 @@ def main() -> None:
             proto = int8_onnx(model, calibration, tmp)
             graphs["int8 lean, scan chunk 1"] = with_metadata(proto, model, 12 * p)
 
-    engines = {name: hsurf.Engine(data, threads=threads) for name, data in graphs.items()}
+    engines = {name: hsurf.Engine(data, threads=threads, mode="per-point")
+               for name, data in graphs.items()}
     runners: dict[str, Callable[[np.ndarray], np.ndarray]] = {
         name: engine.run_patches for name, engine in engines.items()}
     single = "fp32 lean, scan chunk 1, 1 thread"

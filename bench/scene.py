@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 import hsurf
+from hsurf.engine import DEFAULT_FAST_COVERAGE
 
 from _data import million_point_scene
 
@@ -84,14 +85,16 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--sample", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--fast-coverage", type=int, nargs="+", default=[2], metavar="N",
-                        help="fast-mode coverage values to run the CLI with (default 2)")
+    parser.add_argument("--fast-coverage", type=int, nargs="+",
+                        default=[DEFAULT_FAST_COVERAGE], metavar="N",
+                        help="fast-mode coverage values to run the CLI with (default: "
+                        f"{DEFAULT_FAST_COVERAGE}, the engine default)")
     parser.add_argument("--no-per-point", action="store_true",
                         help="skip the per-point sample")
     args = parser.parse_args()
 
     points, what = million_point_scene(args.points)
-    engine = hsurf.Engine(args.model, threads=args.threads)
+    engine = hsurf.Engine(args.model, threads=args.threads, mode="per-point")
     name = engine.metadata.get("hsurf.model_name", "?")
     print(f"scene: {len(points):,} points ({what}); model {name} (P = {engine.patch_size}, "
           f"fast mode: {'yes' if engine.has_fast_mode else 'no'}); {args.threads} threads")

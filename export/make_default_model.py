@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import time
 from pathlib import Path
@@ -27,21 +28,27 @@ from hsurf.training.train import load_checkpoint
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
+DEFAULT_COVERAGE = inspect.signature(hsurf.Engine).parameters["fast_coverage"].default
+
+
+def fast_row(coverage: int) -> str:
+    """Row name of fast mode at `coverage`; the Engine's default coverage is plain "hsurf fast"."""
+    return "hsurf fast" if coverage == DEFAULT_COVERAGE else f"hsurf fast c{coverage}"
 
 
 def measure(model_path: Path, data_config: DataConfig, threads: int,
-            fast: bool = True) -> dict:
+            fast_coverages: tuple[int, ...] = (DEFAULT_COVERAGE,)) -> dict:
     """RMSE (degrees) per variant for the model and PCA at each k, on the same query points.
 
-    Per-point mode is run on the query points. With `fast` (and a model with a point head),
-    fast mode is run on every point of each validation cloud, as a user would run it on a
-    scene, and scored on the same query points.
+    Per-point mode is run on the query points. For each coverage in `fast_coverages` (with a
+    model that has a point head), fast mode is run on every point of each validation cloud, as
+    a user would run it on a scene, and scored on the same query points.
     """
     engine = hsurf.Engine(model_path, threads=threads)
-    fast = fast and engine.has_fast_mode
+    coverages = tuple(fast_coverages) if engine.has_fast_mode else ()
     errors: dict[str, dict[str, list[np.ndarray]]] = {}
-    seconds = {"hsurf": 0.0, "hsurf fast": 0.0}
-    counts = {"hsurf": 0, "hsurf fast": 0}
+    seconds = {"hsurf": 0.0, **{fast_row(c): 0.0 for c in coverages}}
+    counts = dict.fromkeys(seconds, 0)
     start = time.perf_counter()
     for item in validation_clouds(data_config):
         cloud = hsurf.Cloud(item.points, threads=threads)
@@ -51,12 +58,13 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
         rows = {"hsurf": engine.estimate(cloud, indices=item.queries)}
         seconds["hsurf"] += time.perf_counter() - t0
         counts["hsurf"] += len(item.queries)
-        if fast:
-            engine.mode = "fast"
+        engine.mode = "fast"
+        for coverage in coverages:
+            engine.fast_coverage = coverage
             t0 = time.perf_counter()
-            rows["hsurf fast"] = engine.estimate(cloud)[item.queries]
-            seconds["hsurf fast"] += time.perf_counter() - t0
-            counts["hsurf fast"] += len(cloud)
+            rows[fast_row(coverage)] = engine.estimate(cloud)[item.queries]
+            seconds[fast_row(coverage)] += time.perf_counter() - t0
+            counts[fast_row(coverage)] += len(cloud)
         for k in PCA_K:
             rows[f"PCA k={k}"] = hsurf.pca_normals(cloud, k=k, indices=item.queries)
         for method, normals in rows.items():
@@ -71,15 +79,15 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
         row["average"] = float(np.mean([row[v] for v in VARIANTS]))
     speed = {m: counts[m] / seconds[m] for m in seconds if seconds[m] > 0}
     return {"rmse": table, "seconds": time.perf_counter() - start, "threads": threads,
-            "points_per_second": speed,
+            "points_per_second": speed, "fast_coverages": list(coverages),
             "queries_per_shape_and_variant": data_config.val_queries}
 
 
 def print_table(results: dict) -> None:
     cols = [*VARIANTS, "average"]
-    print(f"{'method':<12}" + "".join(f"{c:>12}" for c in cols))
+    print(f"{'method':<16}" + "".join(f"{c:>12}" for c in cols))
     for method, row in results["rmse"].items():
-        print(f"{method:<12}" + "".join(f"{row[c]:12.2f}" for c in cols))
+        print(f"{method:<16}" + "".join(f"{row[c]:12.2f}" for c in cols))
     for method, rate in results["points_per_second"].items():
         print(f"{method}: {rate:.0f} points/s with {results['threads']} thread(s)")
 
@@ -92,8 +100,17 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         lines.append(f"| {method} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + " |")
     best_pca = {c: min(results["rmse"][f"PCA k={k}"][c] for k in PCA_K) for c in cols}
     model = results["rmse"]["hsurf"]
-    wins = [c for c in cols if model[c] < best_pca[c]]
-    ratio = model["average"] / results["rmse"]["PCA k=128"]["average"]
+    pca128 = results["rmse"]["PCA k=128"]["average"]
+    verdicts = []
+    for method, row in results["rmse"].items():
+        if not method.startswith("hsurf"):
+            continue
+        wins = [c for c in cols if row[c] < best_pca[c]]
+        losses = [c for c in cols if c not in wins]
+        verdicts.append(
+            f"- `{method}`: better than the best PCA in {len(wins)} of {len(cols)} columns"
+            + (f" (not in: {', '.join(losses)})" if losses else "")
+            + f"; average / PCA(k=128) average = {row['average'] / pca128:.2f}.")
     hours = (state.get("wall_seconds") or 0) / 3600
     history = state.get("history") or []
     last = history[-1] if history else {}
@@ -105,10 +122,10 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
     fast_note = ""
-    if "hsurf fast" in results["rmse"]:
-        diff = results["rmse"]["hsurf fast"]["average"] - model["average"]
-        fast_note = (f"Fast mode (`mode=\"fast\"`, run on every point of each cloud) minus "
-                     f"per-point average: {diff:+.2f} degrees.\n")
+    for coverage in results.get("fast_coverages", ()):
+        diff = results["rmse"][fast_row(coverage)]["average"] - model["average"]
+        fast_note += (f"Fast mode (`mode=\"fast\"`, `fast_coverage={coverage}`, run on every "
+                      f"point of each cloud) minus per-point average: {diff:+.2f} degrees.\n")
     return f"""# Model card: {meta['hsurf.model_name']}
 
 The default model shipped in `python/hsurf/models/default.onnx`, produced by
@@ -136,15 +153,18 @@ autocast as the run trains): {speed_text}.
 
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 {results['queries_per_shape_and_variant']} query points per shape and variant, through the native
-engine (`hsurf`: per-point mode; `hsurf fast`: fast mode), PCA on the same points:
+engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the default
+`fast_coverage` = {DEFAULT_COVERAGE}; `hsurf fast cN`: `fast_coverage` = N), PCA on the same points:
 
 {chr(10).join(lines)}
 
 Speed in this measurement ({results['threads']} thread(s)): {rates}.
 {fast_note}
-Better than the best PCA in: {', '.join(wins) if wins else 'no column'}
-({len(wins)} of {len(cols)}). Average / PCA(k=128) average = {ratio:.2f} (target <= 0.62; the
-paper's ratio on PCPNet is 10.11 / 16.25 = 0.62).
+{chr(10).join(verdicts)}
+
+The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
+10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
+at coverage {DEFAULT_COVERAGE}, the `hsurf fast` row.
 """
 
 
@@ -185,7 +205,9 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--name", default=None)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--no-fast", action="store_true", help="skip the fast-mode row")
+    parser.add_argument("--fast-coverage", type=int, nargs="*", default=[DEFAULT_COVERAGE],
+                        metavar="N", help="fast-mode rows at these coverages (none: no fast "
+                        f"row; default: {DEFAULT_COVERAGE}, the engine's default)")
     parser.add_argument("--measure-only", type=Path, default=None, metavar="MODEL",
                         help="print the validation table of MODEL (.onnx) and write nothing; "
                         "CHECKPOINT gives the data configuration")
@@ -197,13 +219,14 @@ def main() -> None:
     if args.data:
         data_config = DataConfig.from_dict({**data_config.to_dict(),
                                             "data_dir": str(args.data.resolve())})
+    coverages = tuple(args.fast_coverage)
     if args.measure_only:
-        print_table(measure(args.measure_only, data_config, args.threads, not args.no_fast))
+        print_table(measure(args.measure_only, data_config, args.threads, coverages))
         return
     name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     output = MODELS / "default.onnx"
     print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name))
-    results = measure(output, data_config, args.threads, not args.no_fast)
+    results = measure(output, data_config, args.threads, coverages)
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),
                                                args.threads)

@@ -88,6 +88,37 @@ def test_fast_coverage_is_passed_to_the_engine(tmp_path, sphere, capsys):
     assert "coverage = 9" in error_line(capsys)
 
 
+def test_mode_options_choose_the_engine_mode(tmp_path, sphere, capsys):
+    """Default --mode auto runs fast mode when the model has a point head; --fast and
+    --per-point are shorthands of --mode; a model without the head runs per-point."""
+    from hsurf.testing import constant_normal_model
+
+    path, points, _ = sphere
+    model = tmp_path / "points.onnx"
+    model.write_bytes(constant_normal_model(32, point_normals=8))
+    results = {}
+    for name, options in {"default": [], "auto": ["--mode", "auto"], "fast": ["--fast"],
+                          "mode fast": ["--mode", "fast"], "per-point": ["--per-point"],
+                          "mode per-point": ["--mode", "per-point"]}.items():
+        out = tmp_path / f"{name.replace(' ', '_')}.npy"
+        assert run("normals", path, "-o", out, "--model", model, "--orient", "none",
+                   *options) == 0
+        expected = "per-point" if name.endswith("per-point") else "fast"
+        assert f"mode {expected}," in capsys.readouterr().out
+        results[name] = np.load(out)[:, 3:]
+    engine = hsurf.Engine(model, mode="fast")
+    np.testing.assert_allclose(results["default"], engine.estimate(points), atol=1e-6)
+    for name in ("auto", "fast", "mode fast"):
+        np.testing.assert_array_equal(results[name], results["default"])
+    np.testing.assert_array_equal(results["mode per-point"], results["per-point"])
+    engine.mode = "per-point"
+    np.testing.assert_allclose(results["per-point"], engine.estimate(points), atol=1e-6)
+    assert not np.allclose(results["per-point"], results["default"], atol=1e-3)
+    with pytest.raises(SystemExit) as exit_info:
+        run("normals", path, "-o", tmp_path / "x.npy", "--mode", "quick")
+    assert exit_info.value.code == 2 and "'quick'" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("suffix", [".las", ".laz"])
 def test_las_output_keeps_every_dimension(tmp_path, model, suffix):
     laspy = pytest.importorskip("laspy")

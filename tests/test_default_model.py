@@ -12,9 +12,14 @@ from hsurf.metrics import angle_errors, rmse
 from hsurf.models import MODELS_DIR, default_model_path
 
 
-@pytest.fixture(scope="module")
-def engine() -> hsurf.Engine:
-    return hsurf.Engine(threads=2)
+@pytest.fixture(scope="module", params=["per-point", "fast"])
+def engine(request) -> hsurf.Engine:
+    """The shipped model in each mode ("fast" needs its point head)."""
+    default = hsurf.Engine(threads=2)
+    if request.param == "fast" and not default.has_fast_mode:
+        pytest.skip("the shipped model has no point head (no fast mode)")
+    default.mode = request.param
+    return default
 
 
 @pytest.fixture(scope="module")
@@ -91,15 +96,17 @@ def test_deterministic_across_runs_and_thread_counts(engine):
     queries = np.arange(0, 5000, 25)
     first = engine.estimate(points, indices=queries)
     np.testing.assert_array_equal(engine.estimate(points, indices=queries), first)
-    single = hsurf.Engine(threads=1).estimate(points, indices=queries)
+    single = hsurf.Engine(threads=1, mode=engine.mode).estimate(points, indices=queries)
     np.testing.assert_array_equal(single, first)
 
 
-def test_fast_mode_of_the_shipped_model(engine):
+def test_fast_mode_of_the_shipped_model_is_the_default_on_whole_clouds():
+    engine = hsurf.Engine(threads=2)
     if not engine.has_fast_mode:
         pytest.skip("the shipped model has no point head (no fast mode)")
+    assert engine.mode == "fast"  # mode="auto"
     points, normals, edge_distance = box(n=20_000, seed=4)
-    fast = hsurf.Engine(threads=2, mode="fast").estimate(points)
+    fast = engine.estimate(points)
     inner = edge_distance > 0.3
     err = angle_errors(fast[inner], normals[inner])
     assert rmse(err) < 3.0, rmse(err)

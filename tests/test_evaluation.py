@@ -278,6 +278,36 @@ def test_cli_end_to_end(folder, model_file, tmp_path, capsys, monkeypatch):
     png_size(tmp_path / "box-errors.png")  # the default heat-map name
 
 
+def test_cli_mode_is_used_and_reported(folder, tmp_path, capsys):
+    from hsurf.testing import constant_normal_model
+
+    model = tmp_path / "head.onnx"
+    model.write_bytes(constant_normal_model(32, point_normals=8))
+    reports = {}
+    for mode in ("auto", "per-point", "fast"):
+        out = tmp_path / f"{mode}.json"
+        assert cli.main(["eval", str(folder), "--lists", "planes", "--model", str(model),
+                         "--threads", "1", "--pca-k", "32", "--mode", mode, "--json",
+                         str(out), "--quiet"]) == 0
+        expected = "per-point" if mode == "per-point" else "fast"
+        assert f"mode {expected}" in capsys.readouterr().out
+        reports[mode] = json.loads(out.read_text())
+        assert reports[mode]["model"]["mode"] == expected
+    assert reports["auto"]["lists"] == reports["fast"]["lists"]
+    code = cli.main(["eval", str(folder), "--lists", "planes", "--model", str(model_file_of(
+        tmp_path)), "--mode", "fast", "--quiet"])
+    assert code == 2 and "patch-to-patch head" in capsys.readouterr().err
+
+
+def model_file_of(root: Path) -> Path:
+    """A contract model without a point head."""
+    from hsurf.testing import constant_normal_model
+
+    path = root / "no-head.onnx"
+    path.write_bytes(constant_normal_model(32))
+    return path
+
+
 def test_cli_heatmap_of_a_shape_outside_the_lists(folder, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     code = cli.main([

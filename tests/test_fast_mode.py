@@ -29,7 +29,7 @@ def test_fast_mode_covers_every_point_and_follows_the_surface(fast_model):
     assert normals.shape == (20000, 3) and np.isfinite(normals).all()
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
     assert angle_deg(normals, exact).max() < 5.0
-    per_point = hsurf.Engine(fast_model, threads=2).estimate(points)
+    per_point = hsurf.Engine(fast_model, mode="per-point", threads=2).estimate(points)
     assert np.median(angle_deg(normals, per_point)) < 1.0
 
 
@@ -54,6 +54,30 @@ def test_fast_mode_on_indices(fast_model):
     normals = hsurf.Engine(fast_model, mode="fast").estimate(points, indices=idx)
     assert normals.shape == (len(idx), 3)
     assert angle_deg(normals, exact[idx]).max() < 5.0
+
+
+def test_auto_mode_is_fast_with_a_point_head_and_per_point_without(fast_model):
+    points, _ = noisy_sphere(4000, seed=5, noise=0.01)
+    auto = hsurf.Engine(fast_model, threads=1)
+    assert auto.mode == "fast"
+    fast = hsurf.Engine(fast_model, mode="fast", threads=1).estimate(points)
+    per_point = hsurf.Engine(fast_model, mode="per-point", threads=1).estimate(points)
+    np.testing.assert_array_equal(auto.estimate(points), fast)
+    np.testing.assert_array_equal(hsurf.estimate_normals(points, model=fast_model, threads=1),
+                                  fast)
+    np.testing.assert_array_equal(
+        hsurf.estimate_normals(points, model=fast_model, threads=1, mode="per-point"), per_point)
+    assert not np.array_equal(fast, per_point)  # the modes differ, so the checks above can fail
+    auto.mode = "per-point"
+    assert auto.mode == "per-point"
+    auto.mode = "auto"
+    assert auto.mode == "fast"
+    no_head = hsurf.Engine(constant_normal_model(P), threads=1)
+    assert no_head.mode == "per-point"
+    no_head.mode = "auto"
+    assert no_head.mode == "per-point"
+    with pytest.raises(hsurf.InputError, match="mode must be"):
+        no_head.mode = "quick"
 
 
 def test_fast_mode_needs_a_point_head():

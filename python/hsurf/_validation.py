@@ -106,3 +106,11 @@ def as_indices(indices: object, count: int) -> np.ndarray:
         bad = lo if lo < 0 else hi
         raise InputError(f"index {bad} is out of range for a cloud of {count} points")
     return np.ascontiguousarray(array, dtype=np.int64)
+
+
+def as_viewpoint(viewpoint: object) -> np.ndarray:
+    """A sensor position as (3,) float64; None means the origin."""
+    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+    if vp.shape != (3,) or not np.isfinite(vp).all():
+        raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
+    return vp

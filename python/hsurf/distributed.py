@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from . import scene
-from .engine import Engine
+from .engine import DEFAULT_FAST_COVERAGE, MODES, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -185,7 +185,7 @@ def process_tiles(
     workers: int | None = None,
     threads_per_worker: int = 1,
     memory_budget_mb: float = 1024,
-    mode: str = "per-point",
+    mode: str = "auto",
     retries: int = 2,
     progress: Callable[[int, int], None] | None = None,
     *,
@@ -193,7 +193,7 @@ def process_tiles(
     viewpoint: object = None,
     split_points: int = DEFAULT_SPLIT_POINTS,
     independent: bool = False,
-    fast_coverage: int = 2,
+    fast_coverage: int = DEFAULT_FAST_COVERAGE,
     scratch_dir: str | os.PathLike[str] | None = None,
 ) -> Summary:
     """Normals of LAS/LAZ tiles: ``OUTPUT_DIR/<input name>`` per input, every dimension kept
@@ -211,7 +211,8 @@ def process_tiles(
             used with a scheduler.
         threads_per_worker: threads of each task's Engine (kNN and ONNX Runtime).
         memory_budget_mb: working memory of one task (a quarter goes to network batches).
-        mode: ``"per-point"`` or ``"fast"`` (needs a model with a point head).
+        mode: ``"per-point"``, ``"fast"`` (needs a model with a point head) or ``"auto"``
+            (fast when the model has a point head), as in :class:`Engine`.
         retries: extra attempts for a task that fails.
         progress: ``progress(done, total)`` in files (done, skipped or failed), on the client.
         orient: None or ``"viewpoint"`` (normals face `viewpoint`, default the origin);
@@ -242,7 +243,8 @@ def process_tiles(
     work = out / WORK_FOLDER
     for sub in ("done", "parts"):
         (work / sub).mkdir(parents=True, exist_ok=True)
-    model_ref = _model_reference(model, work, mode, fast_coverage)
+    model_ref, mode = _model_reference(model, work, mode, fast_coverage)
+    options["mode"] = mode
 
     files, failed = _build_index(paths)
     run_dir = work / f"run-{uuid.uuid4().hex[:12]}"
@@ -287,8 +289,8 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                    viewpoint: object, split_points: int, workers: int | None,
                    scheduler: Any) -> dict[str, Any]:
     """The options that change results (recorded with each output), after checking all."""
-    if mode not in ("per-point", "fast"):
-        raise InputError(f"mode must be 'per-point' or 'fast', not {mode!r}")
+    if mode not in MODES:
+        raise InputError(f"mode must be 'auto', 'per-point' or 'fast', not {mode!r}")
     for name, value in (("retries", retries), ("threads_per_worker", threads),
                         ("split_points", split_points)):
         least = 0 if name == "retries" else 1
@@ -324,8 +326,10 @@ def _check_names(paths: list[Path], out: Path) -> None:
 
 
 def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
-                     mode: str, fast_coverage: int = 2) -> dict[str, Any]:
-    """``{"path": str | None, "sha256": hex}``; validates the model (and `mode`) on the client."""
+                     mode: str, fast_coverage: int = DEFAULT_FAST_COVERAGE,
+                     ) -> tuple[dict[str, Any], str]:
+    """``{"path": str | None, "sha256": hex}`` and the mode `mode` resolves to for this model
+    ("auto" becomes "fast" or "per-point"); validates the model (and `mode`) on the client."""
     from .models import default_model_path
 
     if isinstance(model, (bytes, bytearray, memoryview)):
@@ -337,7 +341,8 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
         except OSError as exc:
             raise ModelError(f"{source}: cannot read the model: {exc}") from exc
     # A bad model (or mode, or coverage) fails here, once.
-    Engine(data, threads=1, memory_budget_mb=16, mode=mode, fast_coverage=fast_coverage)
+    resolved = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
+                      fast_coverage=fast_coverage).mode
     digest = hashlib.sha256(data).hexdigest()
     if model is None:
         path = None  # each worker's own shipped model, checked against the hash
@@ -349,7 +354,7 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
         path = str(shipped)
     else:
         path = str(Path(model).resolve())
-    return {"path": path, "sha256": digest}
+    return {"path": path, "sha256": digest}, resolved
 
 
 def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFailure]]:

@@ -18,6 +18,13 @@ from .models import default_model_path
 #: Default memory budget of one network batch (patches plus activations), in MiB.
 DEFAULT_MEMORY_BUDGET_MB = 1024
 
+#: Engine modes; ``"auto"`` resolves to ``"fast"`` for a model with a point head, else
+#: ``"per-point"``.
+MODES = ("auto", "per-point", "fast")
+
+#: Default patches covering each point in fast mode (see :class:`Engine`).
+DEFAULT_FAST_COVERAGE = 1
+
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
 
@@ -31,9 +38,11 @@ class Engine:
         device: ``"cpu"`` or ``"cuda"`` (needs ``onnxruntime-gpu``).
         batch_size: patches per network call; None chooses it from `memory_budget_mb`.
         memory_budget_mb: memory allowed for one batch of patches and network activations.
-        mode: ``"per-point"`` (one patch per point, the published method) or ``"fast"``
+        mode: ``"per-point"`` (one patch per point, the published method), ``"fast"``
             (patch-to-patch: each patch predicts the normals of its M nearest points; needs a
-            model with a point head, see :attr:`has_fast_mode`).
+            model with a point head, see :attr:`has_fast_mode`), or ``"auto"`` (the default:
+            fast when the model has a point head, else per-point; with the shipped model fast
+            mode is both faster and more accurate, see its model card).
         fast_coverage: in fast mode, the minimum number of patches covering each point
             (1 <= fast_coverage <= M).
         fast_reach: in fast mode, the share (0, 1] of the M nearest points of a patch it
@@ -55,13 +64,12 @@ class Engine:
         device: str = "cpu",
         batch_size: int | None = None,
         memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
-        mode: str = "per-point",
-        fast_coverage: int = 2,
+        mode: str = "auto",
+        fast_coverage: int = DEFAULT_FAST_COVERAGE,
         fast_reach: float = 1.0,
     ) -> None:
         self.threads = check_threads(threads)
-        if mode not in ("per-point", "fast"):
-            raise InputError(f"mode must be 'per-point' or 'fast', not {mode!r}")
+        _check_mode(mode)
         if isinstance(fast_coverage, bool) or not isinstance(fast_coverage, (int, np.integer)) \
                 or fast_coverage < 1:
             raise InputError(f"fast_coverage must be a positive integer, not {fast_coverage!r}")
@@ -96,10 +104,8 @@ class Engine:
         else:
             raise InputError(f"model must be a path, bytes or None, not {type(model).__name__}")
         self._model = native
-        if mode == "fast" and not self.has_fast_mode:
-            raise ModelError("mode='fast' needs a model with a patch-to-patch head (output "
-                             "'point_normals'); this model has none")
-        if mode == "fast" and self.fast_coverage > self._model.point_normals:
+        self.mode = mode
+        if self._mode == "fast" and self.fast_coverage > self._model.point_normals:
             raise InputError(f"fast_coverage = {self.fast_coverage} must be at most the model's "
                              f"point_normals ({self._model.point_normals})")
         self._engine = _engine.Engine(
@@ -116,13 +122,15 @@ class Engine:
 
     @property
     def mode(self) -> str:
-        """``"per-point"`` or ``"fast"``; settable (fast needs :attr:`has_fast_mode`)."""
+        """``"per-point"`` or ``"fast"``; settable, also to ``"auto"`` (fast needs
+        :attr:`has_fast_mode`)."""
         return self._mode
 
     @mode.setter
     def mode(self, value: str) -> None:
-        if value not in ("per-point", "fast"):
-            raise InputError(f"mode must be 'per-point' or 'fast', not {value!r}")
+        _check_mode(value)
+        if value == "auto":
+            value = "fast" if self.has_fast_mode else "per-point"
         if value == "fast" and not self.has_fast_mode:
             raise ModelError("mode='fast' needs a model with a patch-to-patch head (output "
                              "'point_normals'); this model has none")
@@ -230,9 +238,21 @@ def estimate_normals(
     indices: object = None,
     model: str | os.PathLike[str] | bytes | None = None,
     threads: int | None = None,
+    mode: str = "auto",
+    fast_coverage: int = DEFAULT_FAST_COVERAGE,
 ) -> np.ndarray:
-    """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`."""
-    return Engine(model=model, threads=threads).estimate(points, indices)
+    """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`.
+
+    `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode` and `fast_coverage` are
+    as in :class:`Engine`.
+    """
+    return Engine(model=model, threads=threads, mode=mode,
+                  fast_coverage=fast_coverage).estimate(points, indices)
+
+
+def _check_mode(mode: object) -> None:
+    if not isinstance(mode, str) or mode not in MODES:
+        raise InputError(f"mode must be 'auto', 'per-point' or 'fast', not {mode!r}")
 
 
 def runtime_info() -> dict[str, object]:

@@ -118,7 +118,7 @@ class Evaluation:
         methods: method labels in table order (the model first, then PCA by k).
         lists: one entry per list, in the given order.
         shapes: shape name -> its errors (each shape evaluated once even if listed twice).
-        model: model information (label, name, path, patch_size) or None without a model.
+        model: model information (label, name, path, patch_size, mode) or None without a model.
         max_queries: the query subsampling cap, or None.
         seed: the subsampling seed.
     """
@@ -411,6 +411,7 @@ def evaluate(
             "name": engine.metadata.get("hsurf.model_name"),
             "path": str(engine.model_path) if engine.model_path is not None else None,
             "patch_size": engine.patch_size,
+            "mode": engine.mode,
         }
     return Evaluation(folder, methods, entries, shapes, model, max_queries, seed)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_points
+from ._validation import as_points, as_viewpoint
 from .cloud import Cloud
 from .errors import InputError
 
@@ -62,10 +62,7 @@ def orient_normals(
     if nrm.shape != pts.shape:
         raise InputError(f"normals must have shape {pts.shape}, got {nrm.shape}")
     if method == "viewpoint":
-        vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
-        if vp.shape != (3,) or not np.isfinite(vp).all():
-            raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
-        _orient_towards(pts, nrm, vp)
+        _orient_towards(pts, nrm, as_viewpoint(viewpoint))
         return nrm
     if method == "mst":
         if viewpoint is not None:

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points
+from ._validation import as_points, as_viewpoint
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
@@ -289,12 +289,7 @@ def _block_bytes(budget_bytes: float) -> int:
 
 def _checked_viewpoint(orient: str | None, viewpoint: object) -> np.ndarray | None:
     """The (3,) float64 `viewpoint` (default the origin) for ``orient="viewpoint"``, else None."""
-    if orient != "viewpoint":
-        return None
-    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
-    if vp.shape != (3,) or not np.isfinite(vp).all():
-        raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
-    return vp
+    return as_viewpoint(viewpoint) if orient == "viewpoint" else None
 
 
 def _check_count(engine: Engine, n: int) -> None:

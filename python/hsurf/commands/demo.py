@@ -50,10 +50,9 @@ def run(args: argparse.Namespace) -> int:
             raise PointCloudFileError(f"{image_path}: the output folder {folder} does not exist")
     scan = lidar_scan(seed=args.seed)
     print(f"synthetic LiDAR scan: {len(scan.points):,} points with exact normals")
-    engine = Engine(model=args.model, threads=args.threads)
+    engine = Engine(model=args.model, threads=args.threads,
+                    mode="per-point" if args.per_point else "auto")
     name = engine.metadata.get("hsurf.model_name", "?")
-    if engine.has_fast_mode and not args.per_point:
-        engine.mode = "fast"
     start = time.perf_counter()
     learned = engine.estimate(scan.points)
     seconds = time.perf_counter() - start

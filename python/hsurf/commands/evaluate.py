@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "FOLDER/list, '.txt' optional)")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--mode", choices=("auto", "per-point", "fast"), default="auto",
+                        help="engine mode on the query points (default auto: fast when the "
+                             "model has a point head; see hsurf normals --mode)")
     parser.add_argument("--pca-k", nargs="+", type=int, default=[32, 64, 128], metavar="K",
                         help="PCA neighbourhood sizes shown beside the model (default: 32 64 128)")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON")
@@ -62,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     if wants_plot and importlib.util.find_spec("matplotlib") is None:
         return _fail("--plot and --heatmap need matplotlib: pip install 'hsurf[eval]'")
 
-    engine = Engine(model=args.model, threads=args.threads)
+    engine = Engine(model=args.model, threads=args.threads, mode=args.mode)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     options = dict(engine=engine, pca_k=args.pca_k, max_queries=args.max_queries,
                    seed=args.seed, threads=args.threads)
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     model = result.model or {}
     print(f"model: {model.get('label')} ({model.get('path') or 'bytes'}), "
-          f"patch size {model.get('patch_size')}")
+          f"patch size {model.get('patch_size')}, mode {model.get('mode')}")
     print(f"folder: {args.folder}")
     print(format_report(result))
 

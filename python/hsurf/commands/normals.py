@@ -65,7 +65,7 @@ def _positive_float(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..engine import DEFAULT_MEMORY_BUDGET_MB
+    from ..engine import DEFAULT_FAST_COVERAGE, DEFAULT_MEMORY_BUDGET_MB, MODES
 
     parser.add_argument("input", type=Path, nargs="+",
                         help="point cloud: .xyz .txt .pts .csv .ply .las .laz .pcd .npy .bin; "
@@ -97,13 +97,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bin-columns", type=_positive_int, default=4, metavar="N",
                         help="float32 values per point of a .bin input: 4 = KITTI/Velodyne "
                              "x y z intensity (default), 5 = nuScenes x y z intensity ring")
-    parser.add_argument("--fast", action="store_true",
-                        help="patch-to-patch mode (each patch predicts the normals of its "
-                             "nearest points; many times faster); models without that head "
-                             "fall back to per-point mode with a note")
-    parser.add_argument("--fast-coverage", type=_positive_int, default=2, metavar="N",
-                        help="with --fast: patches covering each point (default 2; 1 is about "
-                             "twice as fast and a little less accurate)")
+    parser.add_argument("--mode", choices=MODES, default="auto",
+                        help="'fast': patch-to-patch (each patch predicts the normals of its "
+                             "nearest points; many times faster, and with the shipped model "
+                             "more accurate); 'per-point': one patch per point (the published "
+                             "method); 'auto' (default): fast when the model has that head, "
+                             "else per-point")
+    parser.add_argument("--fast", dest="mode", action="store_const", const="fast",
+                        help="same as --mode fast; a model without the head falls back to "
+                             "per-point mode with a note")
+    parser.add_argument("--per-point", dest="mode", action="store_const", const="per-point",
+                        help="same as --mode per-point")
+    parser.add_argument("--fast-coverage", type=_positive_int, default=DEFAULT_FAST_COVERAGE,
+                        metavar="N",
+                        help=f"fast mode: patches covering each point (default "
+                             f"{DEFAULT_FAST_COVERAGE}; 1 is about twice as fast and a little "
+                             "less accurate, 2 a little more accurate)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary")
     tiles = parser.add_argument_group(
@@ -215,24 +224,31 @@ def run(args: argparse.Namespace) -> int:
         rate = len(usable) / max(seconds, 1e-9)
         skipped = len(points) - len(usable)
         note = f", {skipped:,} non-finite points skipped" if skipped else ""
-        print(f"{len(points):,} points, {seconds:.1f} s ({rate:,.0f} points/s), orientation "
-              f"{method}{note} -> {args.output}")
+        print(f"{len(points):,} points, {seconds:.1f} s ({rate:,.0f} points/s), mode "
+              f"{engine.mode}, orientation {method}{note} -> {args.output}")
     return 0
 
 
 def _engine(args: argparse.Namespace):
-    """The Engine for this run (fast mode when asked for and the model has the head)."""
+    """The Engine for this run, in the mode asked for (see _resolve_mode)."""
     from ..engine import Engine
 
     engine = Engine(model=args.model, threads=args.threads, batch_size=args.batch_size,
                     memory_budget_mb=args.memory_budget / 4, fast_coverage=args.fast_coverage)
-    if args.fast:
-        if engine.has_fast_mode:
-            engine.mode = "fast"
-        elif not args.quiet:
+    engine.mode = _resolve_mode(args, engine.has_fast_mode)
+    return engine
+
+
+def _resolve_mode(args: argparse.Namespace, has_fast_mode: bool) -> str:
+    """'fast' or 'per-point'; --mode fast with a model without a point head notes its fallback."""
+    if args.mode == "fast" and not has_fast_mode:
+        if not args.quiet:
             print("hsurf: note: this model has no patch-to-patch head; --fast runs per-point "
                   "mode", file=sys.stderr)
-    return engine
+        return "per-point"
+    if args.mode == "auto":
+        return "fast" if has_fast_mode else "per-point"
+    return args.mode
 
 
 def _run_las(args: argparse.Namespace) -> int:
@@ -280,13 +296,8 @@ def _run_tiles(args: argparse.Namespace) -> int:
     if method == "viewpoint" and args.viewpoint is None:
         raise InputError("--orient viewpoint needs --viewpoint X,Y,Z for tiles")
     inputs = find_inputs(args.input)
-    mode = "per-point"
-    if args.fast:
-        if Engine(model=args.model, threads=1, memory_budget_mb=16).has_fast_mode:
-            mode = "fast"
-        elif not args.quiet:
-            print("hsurf: note: this model has no patch-to-patch head; --fast runs per-point "
-                  "mode", file=sys.stderr)
+    mode = _resolve_mode(
+        args, Engine(model=args.model, threads=1, memory_budget_mb=16).has_fast_mode)
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
