@@ -355,3 +355,16 @@ def test_demo_writes_ply_and_png(tmp_path, capsys):
 def test_demo_output_folder_missing(tmp_path, capsys):
     assert run("demo", "-o", tmp_path / "no" / "demo.ply") == 2
     assert "does not exist" in error_line(capsys)
+
+
+def test_info_prints_the_runtime_the_metadata_and_the_default_mode(tmp_path, model, capsys):
+    from hsurf.testing import constant_normal_model
+
+    assert run("info", "--model", model) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("ONNX Runtime ") and f"model: {model}" in out
+    assert "hsurf.patch_size = 16" in out and "default mode: per-point" in out
+    head = tmp_path / "head.onnx"
+    head.write_bytes(constant_normal_model(32, point_normals=8))
+    assert run("info", "--model", head) == 0
+    assert "default mode: fast" in capsys.readouterr().out
