@@ -48,12 +48,19 @@ def test_fast_mode_is_deterministic_and_thread_independent(fast_model):
     np.testing.assert_array_equal(a, b)
 
 
-def test_fast_mode_on_indices(fast_model):
+@pytest.mark.parametrize("coverage", [1, 2])
+def test_fast_mode_on_indices(fast_model, coverage):
     points, exact = noisy_sphere(8000, seed=4)
     idx = np.arange(0, 8000, 7)
-    normals = hsurf.Engine(fast_model, mode="fast").estimate(points, indices=idx)
+    normals = hsurf.Engine(fast_model, mode="fast", fast_coverage=coverage).estimate(
+        points, indices=idx)
     assert normals.shape == (len(idx), 3)
-    assert angle_deg(normals, exact[idx]).max() < 5.0
+    err = angle_deg(normals, exact[idx])
+    # The point head copies the seed's normal, so a point's error is at most the angle to the
+    # farthest seed whose M nearest points include it (at most 7.4 degrees for M = 16 of
+    # these 8,000 points); the distance weighting keeps it lower, more so with more seeds.
+    assert err.max() < (5.0 if coverage == 2 else 8.0), err.max()
+    assert np.sqrt(np.mean(err**2)) < (2.5 if coverage == 2 else 3.5)
 
 
 def test_auto_mode_is_fast_with_a_point_head_and_per_point_without(fast_model):
