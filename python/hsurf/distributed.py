@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from . import scene
+from ._validation import as_viewpoint
 from .engine import DEFAULT_FAST_COVERAGE, MODES, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
@@ -309,7 +310,7 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                          "support orient=None or 'viewpoint'")
     if orient not in (None, "none", "viewpoint"):
         raise InputError(f"orient must be None or 'viewpoint', not {orient!r}")
-    vp = scene._checked_viewpoint(orient, viewpoint)
+    vp = as_viewpoint(viewpoint) if orient == "viewpoint" else None
     return {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
 
 
