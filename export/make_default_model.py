@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import hsurf
+from hsurf.engine import DEFAULT_FAST_COVERAGE as DEFAULT_COVERAGE
 from hsurf.metrics import angle_errors, rmse
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
@@ -28,7 +28,6 @@ from hsurf.training.train import load_checkpoint
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
-DEFAULT_COVERAGE = inspect.signature(hsurf.Engine).parameters["fast_coverage"].default
 
 
 def fast_row(coverage: int) -> str:

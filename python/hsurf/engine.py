@@ -75,7 +75,6 @@ class Engine:
             raise InputError(f"fast_coverage must be a positive integer, not {fast_coverage!r}")
         if not is_real(fast_reach) or not 0.0 < fast_reach <= 1.0:
             raise InputError(f"fast_reach must be in (0, 1], not {fast_reach!r}")
-        self._mode = mode
         self.fast_coverage = int(fast_coverage)
         self.fast_reach = float(fast_reach)
         if device not in ("cpu", "cuda"):

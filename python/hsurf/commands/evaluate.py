@@ -12,13 +12,15 @@ HELP = "evaluate a model against PCA on a PCPNet-format folder and list files"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..engine import MODES
+
     parser.add_argument("folder", type=Path, help="PCPNet-format folder (.xyz, .normals, .pidx)")
     parser.add_argument("--lists", nargs="+", required=True, metavar="LIST",
                         help="list files, one column each (also looked up in FOLDER and "
                              "FOLDER/list, '.txt' optional)")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--mode", choices=("auto", "per-point", "fast"), default="auto",
+    parser.add_argument("--mode", choices=MODES, default="auto",
                         help="engine mode on the query points (default auto: fast when the "
                              "model has a point head; see hsurf normals --mode)")
     parser.add_argument("--pca-k", nargs="+", type=int, default=[32, 64, 128], metavar="K",
