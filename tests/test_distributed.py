@@ -346,3 +346,28 @@ def test_independent_files_ignore_their_neighbours(data, client, tmp_path):
     alone = normals_of(laspy.read(tmp_path / "alone.las"))
     angle = unoriented_angle_deg(normals_of(laspy.read(out / "simple.las")), alone)
     assert np.all(angle < 0.01)
+
+
+def test_summary_and_cli_report_the_mode_that_ran(data, tmp_path, capsys):
+    """"auto" resolves per model (fast with a point head); --fast without a head notes its
+    fallback to per-point. The tiles run and the printed line say the resolved mode."""
+    from hsurf.testing import constant_normal_model
+
+    src = shared_data("las", "simple.las")
+    head = tmp_path / "head.onnx"
+    head.write_bytes(constant_normal_model(P, point_normals=16))
+    for model, mode, expected in ((data.model, "auto", "per-point"), (head, "auto", "fast"),
+                                  (head, "per-point", "per-point")):
+        summary = process_tiles(src, tmp_path / f"{model.stem}-{mode}", model=model, workers=1,
+                                memory_budget_mb=BUDGET, mode=mode)
+        assert summary.ok and summary.mode == expected
+    with pytest.raises(hsurf.ModelError, match="point head|patch-to-patch"):
+        process_tiles(src, tmp_path / "refused", model=data.model, workers=1, mode="fast")
+
+    base = ["normals", str(src), "--memory-budget", str(BUDGET), "--workers", "1"]
+    assert cli.main(base + ["-o", str(tmp_path / "c1"), "--model", str(head)]) == 0
+    assert "mode fast" in capsys.readouterr().out
+    assert cli.main(base + ["-o", str(tmp_path / "c2"), "--model", str(data.model),
+                            "--fast"]) == 0
+    captured = capsys.readouterr()
+    assert "runs per-point" in captured.err and "mode per-point" in captured.out

@@ -358,5 +358,5 @@ PYBIND11_MODULE(_engine, m) {
                 });
           },
           py::arg("cloud"), py::arg("queries") = py::none(), py::arg("progress") = py::none(),
-          py::arg("coverage") = 2, py::arg("reach_fraction") = 1.0);
+          py::arg("coverage") = 1, py::arg("reach_fraction") = 1.0);
 }

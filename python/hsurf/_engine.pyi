@@ -64,6 +64,6 @@ class Engine:
         cloud: Cloud,
         queries: npt.NDArray[np.int64] | None = None,
         progress: Callable[[int, int], None] | None = None,
-        coverage: int = 2,
+        coverage: int = 1,
         reach_fraction: float = 1.0,
     ) -> npt.NDArray[np.float32]: ...

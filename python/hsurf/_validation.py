@@ -15,6 +15,17 @@ MAX_THREADS = 1024
 _CHECK_ROWS = 1 << 20
 
 
+#: Engine modes: "auto" (fast when the model has a point head), "per-point", "fast".
+MODES = ("auto", "per-point", "fast")
+
+
+def check_mode(mode: object) -> str:
+    """`mode` if it is one of :data:`MODES`, else an InputError naming the choices."""
+    if not isinstance(mode, str) or mode not in MODES:
+        raise InputError(f"mode must be one of {', '.join(map(repr, MODES))}, not {mode!r}")
+    return mode
+
+
 def default_threads() -> int:
     """Number of CPUs this process may run on."""
     try:

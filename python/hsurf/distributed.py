@@ -66,8 +66,8 @@ from typing import Any
 import numpy as np
 
 from . import scene
-from ._validation import as_viewpoint
-from .engine import DEFAULT_FAST_COVERAGE, MODES, Engine
+from ._validation import as_viewpoint, check_mode
+from .engine import DEFAULT_FAST_COVERAGE, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -126,12 +126,14 @@ class TileFailure:
 @dataclass(frozen=True)
 class Summary:
     """What :func:`process_tiles` did. ``done`` lists outputs written now, ``skipped`` the
-    inputs whose output was already done, ``failed`` those that kept failing."""
+    inputs whose output was already done, ``failed`` those that kept failing; ``mode`` is the
+    engine mode the tiles ran in (``"auto"`` resolved to ``"fast"`` or ``"per-point"``)."""
 
     done: tuple[TileResult, ...]
     skipped: tuple[Path, ...]
     failed: tuple[TileFailure, ...]
     seconds: float
+    mode: str
 
     @property
     def ok(self) -> bool:
@@ -279,7 +281,7 @@ def process_tiles(
         _remove_stale_temporaries(out, [Path(f["path"]).name for f in files])
     return Summary(tuple(runner.done), tuple(runner.skipped),
                    tuple(sorted(runner.failed.values(), key=lambda f: str(f.input))),
-                   time.perf_counter() - start)
+                   time.perf_counter() - start, mode)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -290,8 +292,7 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                    viewpoint: object, split_points: int, workers: int | None,
                    scheduler: Any) -> dict[str, Any]:
     """The options that change results (recorded with each output), after checking all."""
-    if mode not in MODES:
-        raise InputError(f"mode must be 'auto', 'per-point' or 'fast', not {mode!r}")
+    check_mode(mode)
     for name, value in (("retries", retries), ("threads_per_worker", threads),
                         ("split_points", split_points)):
         least = 0 if name == "retries" else 1

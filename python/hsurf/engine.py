@@ -10,17 +10,14 @@ import numpy as np
 
 from . import _engine
 from ._runtime import ensure_runtime
-from ._validation import as_indices, as_points, check_threads, is_real
+from ._validation import MODES as MODES  # re-exported: hsurf.engine.MODES
+from ._validation import as_indices, as_points, check_mode, check_threads, is_real
 from .cloud import Cloud
 from .errors import InputError, ModelError
 from .models import default_model_path
 
 #: Default memory budget of one network batch (patches plus activations), in MiB.
 DEFAULT_MEMORY_BUDGET_MB = 1024
-
-#: Engine modes; ``"auto"`` resolves to ``"fast"`` for a model with a point head, else
-#: ``"per-point"``.
-MODES = ("auto", "per-point", "fast")
 
 #: Default patches covering each point in fast mode (see :class:`Engine`).
 DEFAULT_FAST_COVERAGE = 1
@@ -69,7 +66,7 @@ class Engine:
         fast_reach: float = 1.0,
     ) -> None:
         self.threads = check_threads(threads)
-        _check_mode(mode)
+        check_mode(mode)
         if isinstance(fast_coverage, bool) or not isinstance(fast_coverage, (int, np.integer)) \
                 or fast_coverage < 1:
             raise InputError(f"fast_coverage must be a positive integer, not {fast_coverage!r}")
@@ -127,7 +124,7 @@ class Engine:
 
     @mode.setter
     def mode(self, value: str) -> None:
-        _check_mode(value)
+        check_mode(value)
         if value == "auto":
             value = "fast" if self.has_fast_mode else "per-point"
         if value == "fast" and not self.has_fast_mode:
@@ -247,11 +244,6 @@ def estimate_normals(
     """
     return Engine(model=model, threads=threads, mode=mode,
                   fast_coverage=fast_coverage).estimate(points, indices)
-
-
-def _check_mode(mode: object) -> None:
-    if not isinstance(mode, str) or mode not in MODES:
-        raise InputError(f"mode must be 'auto', 'per-point' or 'fast', not {mode!r}")
 
 
 def runtime_info() -> dict[str, object]:

@@ -22,7 +22,7 @@
 namespace hsurf {
 
 struct FastOptions {
-  int coverage = 2;         ///< minimum number of seeds whose reach covers each point
+  int coverage = 1;         ///< minimum number of seeds whose reach covers each point
   double reach_fraction = 1.0;  ///< reach = round(reach_fraction * M), at least 1
   uint64_t order_seed = 0x5eed;  ///< seed of the visiting order
 };

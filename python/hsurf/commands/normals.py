@@ -296,8 +296,10 @@ def _run_tiles(args: argparse.Namespace) -> int:
     if method == "viewpoint" and args.viewpoint is None:
         raise InputError("--orient viewpoint needs --viewpoint X,Y,Z for tiles")
     inputs = find_inputs(args.input)
-    mode = _resolve_mode(
-        args, Engine(model=args.model, threads=1, memory_budget_mb=16).has_fast_mode)
+    mode = args.mode
+    if mode == "fast":  # --fast with a model without a point head: per-point, with a note
+        mode = _resolve_mode(
+            args, Engine(model=args.model, threads=1, memory_budget_mb=16).has_fast_mode)
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
@@ -331,7 +333,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
         rate = summary.points / max(summary.seconds, 1e-9)
         print(f"{len(summary.done)} file(s) done, {len(summary.skipped)} already done, "
               f"{len(summary.failed)} failed; {summary.points:,} points, {summary.seconds:.1f} s "
-              f"({rate:,.0f} points/s), mode {mode}, orientation {method} -> {args.output}")
+              f"({rate:,.0f} points/s), mode {summary.mode}, orientation {method} -> {args.output}")
     return 1 if summary.failed else 0
 
 
