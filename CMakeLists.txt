@@ -23,7 +23,8 @@ add_library(hsurf_core STATIC
   cpp/src/ort_runtime.cpp
   cpp/src/model.cpp
   cpp/src/engine.cpp
-  cpp/src/fast_mode.cpp)
+  cpp/src/fast_mode.cpp
+  cpp/src/smoothing.cpp)
 target_include_directories(hsurf_core PUBLIC cpp/include)
 target_link_libraries(hsurf_core PUBLIC Eigen3::Eigen hsurf_nanoflann hsurf_ort_headers ${CMAKE_DL_LIBS})
 find_package(Threads REQUIRED)

@@ -21,6 +21,7 @@ import numpy as np
 
 import hsurf
 from hsurf.engine import DEFAULT_FAST_COVERAGE as DEFAULT_COVERAGE
+from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
@@ -30,23 +31,26 @@ MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
 
 
-def fast_row(coverage: int) -> str:
-    """Row name of fast mode at `coverage`; the Engine's default coverage is plain "hsurf fast"."""
-    return "hsurf fast" if coverage == DEFAULT_COVERAGE else f"hsurf fast c{coverage}"
+def fast_row(coverage: int, smoothing: int) -> str:
+    """Row name of fast mode: "hsurf fast" at the Engine's defaults, else with " cN" (coverage
+    N) and/or " sK" (smoothing over K neighbours, s0: none) appended."""
+    return ("hsurf fast" + (f" c{coverage}" if coverage != DEFAULT_COVERAGE else "")
+            + (f" s{smoothing}" if smoothing != DEFAULT_SMOOTHING else ""))
 
 
 def measure(model_path: Path, data_config: DataConfig, threads: int,
-            fast_coverages: tuple[int, ...] = (DEFAULT_COVERAGE,)) -> dict:
+            fast_settings: tuple[tuple[int, int], ...] = ((DEFAULT_COVERAGE, DEFAULT_SMOOTHING),),
+            ) -> dict:
     """RMSE (degrees) per variant for the model and PCA at each k, on the same query points.
 
-    Per-point mode is run on the query points. For each coverage in `fast_coverages` (with a
-    model that has a point head), fast mode is run on every point of each validation cloud, as
-    a user would run it on a scene, and scored on the same query points.
+    Per-point mode is run on the query points. For each (coverage, smoothing) in
+    `fast_settings` (with a model that has a point head), fast mode is run on every point of
+    each validation cloud, as a user would run it on a scene, and scored on the same points.
     """
     engine = hsurf.Engine(model_path, threads=threads)
-    coverages = tuple(fast_coverages) if engine.has_fast_mode else ()
+    settings = tuple(fast_settings) if engine.has_fast_mode else ()
     errors: dict[str, dict[str, list[np.ndarray]]] = {}
-    seconds = {"hsurf": 0.0, **{fast_row(c): 0.0 for c in coverages}}
+    seconds = {"hsurf": 0.0, **{fast_row(*c): 0.0 for c in settings}}
     counts = dict.fromkeys(seconds, 0)
     start = time.perf_counter()
     for item in validation_clouds(data_config):
@@ -58,12 +62,13 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
         seconds["hsurf"] += time.perf_counter() - t0
         counts["hsurf"] += len(item.queries)
         engine.mode = "fast"
-        for coverage in coverages:
-            engine.fast_coverage = coverage
+        for coverage, smoothing in settings:
+            engine.fast_coverage, engine.fast_smoothing = coverage, smoothing
+            row = fast_row(coverage, smoothing)
             t0 = time.perf_counter()
-            rows[fast_row(coverage)] = engine.estimate(cloud)[item.queries]
-            seconds[fast_row(coverage)] += time.perf_counter() - t0
-            counts[fast_row(coverage)] += len(cloud)
+            rows[row] = engine.estimate(cloud)[item.queries]
+            seconds[row] += time.perf_counter() - t0
+            counts[row] += len(cloud)
         for k in PCA_K:
             rows[f"PCA k={k}"] = hsurf.pca_normals(cloud, k=k, indices=item.queries)
         for method, normals in rows.items():
@@ -78,7 +83,7 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
         row["average"] = float(np.mean([row[v] for v in VARIANTS]))
     speed = {m: counts[m] / seconds[m] for m in seconds if seconds[m] > 0}
     return {"rmse": table, "seconds": time.perf_counter() - start, "threads": threads,
-            "points_per_second": speed, "fast_coverages": list(coverages),
+            "points_per_second": speed, "fast_settings": [list(c) for c in settings],
             "queries_per_shape_and_variant": data_config.val_queries}
 
 
@@ -121,10 +126,11 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
     fast_note = ""
-    for coverage in results.get("fast_coverages", ()):
-        diff = results["rmse"][fast_row(coverage)]["average"] - model["average"]
-        fast_note += (f"Fast mode (`mode=\"fast\"`, `fast_coverage={coverage}`, run on every "
-                      f"point of each cloud) minus per-point average: {diff:+.2f} degrees.\n")
+    for coverage, smoothing in results.get("fast_settings", ()):
+        diff = results["rmse"][fast_row(coverage, smoothing)]["average"] - model["average"]
+        fast_note += (f"Fast mode (`mode=\"fast\"`, `fast_coverage={coverage}`, "
+                      f"`fast_smoothing={smoothing}`, run on every point of each cloud) minus "
+                      f"per-point average: {diff:+.2f} degrees.\n")
     return f"""# Model card: {meta['hsurf.model_name']}
 
 The default model shipped in `python/hsurf/models/default.onnx`, produced by
@@ -152,8 +158,9 @@ autocast as the run trains): {speed_text}.
 
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 {results['queries_per_shape_and_variant']} query points per shape and variant, through the native
-engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the default
-`fast_coverage` = {DEFAULT_COVERAGE}; `hsurf fast cN`: `fast_coverage` = N), PCA on the same points:
+engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults `fast_coverage` =
+{DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}; ` cN`: `fast_coverage` = N; ` sK`:
+`fast_smoothing` = K, s0 without smoothing), PCA on the same points:
 
 {chr(10).join(lines)}
 
@@ -163,7 +170,8 @@ Speed in this measurement ({results['threads']} thread(s)): {rates}.
 
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
-at coverage {DEFAULT_COVERAGE}, the `hsurf fast` row.
+at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours, the
+`hsurf fast` row.
 """
 
 
@@ -207,6 +215,9 @@ def main() -> None:
     parser.add_argument("--fast-coverage", type=int, nargs="*", default=[DEFAULT_COVERAGE],
                         metavar="N", help="fast-mode rows at these coverages (none: no fast "
                         f"row; default: {DEFAULT_COVERAGE}, the engine's default)")
+    parser.add_argument("--fast-smoothing", type=int, nargs="+", default=[DEFAULT_SMOOTHING],
+                        metavar="K", help="... and at each of these smoothings (default: "
+                        f"{DEFAULT_SMOOTHING}, the engine's default; 0: none)")
     parser.add_argument("--measure-only", type=Path, default=None, metavar="MODEL",
                         help="print the validation table of MODEL (.onnx) and write nothing; "
                         "CHECKPOINT gives the data configuration")
@@ -218,14 +229,14 @@ def main() -> None:
     if args.data:
         data_config = DataConfig.from_dict({**data_config.to_dict(),
                                             "data_dir": str(args.data.resolve())})
-    coverages = tuple(args.fast_coverage)
+    settings = tuple((c, k) for c in args.fast_coverage for k in args.fast_smoothing)
     if args.measure_only:
-        print_table(measure(args.measure_only, data_config, args.threads, coverages))
+        print_table(measure(args.measure_only, data_config, args.threads, settings))
         return
     name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     output = MODELS / "default.onnx"
     print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name))
-    results = measure(output, data_config, args.threads, coverages)
+    results = measure(output, data_config, args.threads, settings)
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),
                                                args.threads)

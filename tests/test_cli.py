@@ -68,6 +68,29 @@ def test_quiet_prints_nothing_and_options_are_passed(tmp_path, model, sphere, ca
     assert np.load(out).shape == (2000, 6)
 
 
+def test_fast_smoothing_is_passed_to_the_engine(tmp_path, sphere, capsys):
+    from hsurf.testing import constant_normal_model
+
+    path, points, _ = sphere
+    model = tmp_path / "points.onnx"
+    model.write_bytes(constant_normal_model(32, point_normals=8))
+    for k in (0, 16):
+        out = tmp_path / f"s{k}.npy"
+        assert run("normals", path, "-o", out, "--model", model, "--quiet", "--fast",
+                   "--fast-smoothing", k, "--orient", "none") == 0
+        want = hsurf.Engine(model, mode="fast", fast_smoothing=k).estimate(np.load(out)[:, :3])
+        np.testing.assert_allclose(np.load(out)[:, 3:], want, atol=1e-6)
+    assert not np.allclose(np.load(tmp_path / "s0.npy"), np.load(tmp_path / "s16.npy"))
+    with pytest.raises(SystemExit) as exit_info:  # argparse refuses it
+        run("normals", path, "-o", tmp_path / "x.npy", "--model", model, "--fast-smoothing", -1)
+    assert exit_info.value.code == 2
+    assert "--fast-smoothing: expected a non-negative integer" in capsys.readouterr().err
+    assert run("normals", path, "-o", tmp_path / "x.npy", "--model", model, "--fast",
+               "--fast-smoothing", 5000) == 2
+    assert "fast_smoothing must be an integer in [0, 1024]" in error_line(capsys)
+    assert not (tmp_path / "x.npy").exists()
+
+
 def test_fast_coverage_is_passed_to_the_engine(tmp_path, sphere, capsys):
     from hsurf.testing import constant_normal_model
 

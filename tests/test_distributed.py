@@ -371,3 +371,28 @@ def test_summary_and_cli_report_the_mode_that_ran(data, tmp_path, capsys):
                             "--fast"]) == 0
     captured = capsys.readouterr()
     assert "runs per-point" in captured.err and "mode per-point" in captured.out
+
+
+def test_fast_smoothing_reaches_the_workers_and_the_run_records(data, tmp_path):
+    """Each smoothing gives its own normals, and a rerun with another smoothing into the same
+    folder recomputes instead of keeping the first run's outputs."""
+    import laspy
+
+    from hsurf.testing import constant_normal_model
+
+    src = shared_data("las", "simple.las")
+    head = tmp_path / "head.onnx"
+    head.write_bytes(constant_normal_model(P, point_normals=16))
+    out = tmp_path / "out"
+    normals = {}
+    for k in (0, 16, 0):
+        summary = process_tiles(src, out, model=head, workers=1, memory_budget_mb=BUDGET,
+                                mode="fast", fast_smoothing=k)
+        assert summary.ok and summary.mode == "fast"
+        result = normals_of(laspy.read(out / src.name))
+        if k in normals:
+            np.testing.assert_array_equal(result, normals[k])
+        normals[k] = result
+    assert unoriented_angle_deg(normals[0], normals[16]).max() > 0.1
+    with pytest.raises(hsurf.InputError, match="fast_smoothing"):
+        process_tiles(src, tmp_path / "bad", model=head, workers=1, fast_smoothing=-3)

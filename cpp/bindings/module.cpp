@@ -7,6 +7,7 @@
 #include <pybind11/stl.h>
 
 #include <chrono>
+#include <cmath>
 #include <exception>
 #include <functional>
 #include <memory>
@@ -22,6 +23,7 @@
 #include "hsurf/ort_runtime.hpp"
 #include "hsurf/parallel.hpp"
 #include "hsurf/patches.hpp"
+#include "hsurf/smoothing.hpp"
 
 namespace py = pybind11;
 using namespace hsurf;
@@ -275,7 +277,30 @@ PYBIND11_MODULE(_engine, m) {
             return py::tuple(py::make_tuple(pts, rot, scale));
           },
           py::arg("queries"), py::arg("patch_size"), py::arg("return_neighbors") = false,
-          py::arg("threads") = 1);
+          py::arg("threads") = 1)
+      .def(
+          "smooth_normals",
+          [](IndexedCloud& c, const py::array_t<float, py::array::c_style>& normals,
+             const py::object& queries, int neighbors, float angle_scale, int threads) {
+            const int64_t n = c.cloud().size();
+            if (normals.ndim() != 2 || normals.shape(0) != n || normals.shape(1) != 3)
+              throw InputError("normals must have shape (" + std::to_string(n) + ", 3)");
+            checked_threads(threads);
+            const std::optional<Queries> q = optional_queries(queries, n);
+            const int64_t count = q ? q->size() : n;
+            py::array_t<float> out({count, int64_t{3}});
+            const float* src = normals.data();
+            const int64_t* pq = q ? q->data() : nullptr;
+            float* dst = out.mutable_data();
+            {
+              py::gil_scoped_release release;
+              smooth_normals(c.index(), src, pq, count, SmoothingOptions{neighbors, angle_scale},
+                             dst, threads);
+            }
+            return out;
+          },
+          py::arg("normals"), py::arg("queries") = py::none(), py::arg("neighbors") = 64,
+          py::arg("angle_scale") = 0.1f, py::arg("threads") = 1);
 
   py::class_<Model, std::shared_ptr<Model>>(m, "Model")
       .def_static(
@@ -341,7 +366,7 @@ PYBIND11_MODULE(_engine, m) {
           "estimate_fast",
           [](const Engine& engine, std::shared_ptr<IndexedCloud> cloud,
              const py::object& queries, std::optional<Progress> progress, int coverage,
-             double reach_fraction) {
+             double reach_fraction, int smoothing, float smoothing_angle_scale) {
             IndexedCloud& c = checked_cloud(cloud);
             const int m = engine.model().point_normals();
             if (m > 0 && (coverage < 1 || coverage > m))
@@ -350,6 +375,11 @@ PYBIND11_MODULE(_engine, m) {
             FastOptions fast;
             fast.coverage = coverage;
             fast.reach_fraction = reach_fraction;
+            if (smoothing < 0) throw InputError("smoothing must be >= 0");
+            if (!(smoothing_angle_scale > 0.0f) || !std::isfinite(smoothing_angle_scale))
+              throw InputError("smoothing_angle_scale must be a positive number");
+            fast.smoothing = smoothing;
+            fast.smoothing_angle_scale = smoothing_angle_scale;
             return estimate_normals(
                 c, queries, progress,
                 [&](const KnnIndex& index, const int64_t* pq, int64_t count, float* dst,
@@ -358,5 +388,6 @@ PYBIND11_MODULE(_engine, m) {
                 });
           },
           py::arg("cloud"), py::arg("queries") = py::none(), py::arg("progress") = py::none(),
-          py::arg("coverage") = 1, py::arg("reach_fraction") = 1.0);
+          py::arg("coverage") = 1, py::arg("reach_fraction") = 1.0, py::arg("smoothing") = 0,
+          py::arg("smoothing_angle_scale") = 0.1f);
 }

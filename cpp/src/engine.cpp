@@ -10,6 +10,7 @@
 #include "hsurf/errors.hpp"
 #include "hsurf/parallel.hpp"
 #include "hsurf/patches.hpp"
+#include "hsurf/smoothing.hpp"
 
 namespace hsurf {
 
@@ -86,6 +87,47 @@ void Engine::estimate(const KnnIndex& index, const int64_t* queries, int64_t cou
 
 void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_t count,
                            float* normals, const FastOptions& fast, RunControl& control) const {
+  const int64_t n = index.cloud().size();
+  const int64_t total = queries ? count : n;
+  if (fast.smoothing <= 1 || total == 0 || n < model_->patch_size()) {
+    merge_fast(index, queries, count, normals, fast, control, total);
+    return;
+  }
+  const int k = static_cast<int>(std::min<int64_t>(fast.smoothing, n));
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  std::vector<float> merged(static_cast<size_t>(n) * 3, nan);
+  if (!queries) {
+    merge_fast(index, nullptr, n, merged.data(), fast, control, total);
+  } else {
+    // The targets and their k nearest points, each once, in cloud order.
+    std::vector<char> wanted(static_cast<size_t>(n), 0);
+    constexpr int64_t kChunk = 16384;
+    std::vector<int64_t> nbr(static_cast<size_t>(std::min(count, kChunk)) * k);
+    std::vector<float> d2(nbr.size());
+    for (int64_t start = 0; start < count; start += kChunk) {
+      control.check();
+      const int64_t b = std::min(kChunk, count - start);
+      index.query(queries + start, b, k, nbr.data(), d2.data(), options_.threads);
+      for (int64_t i = 0; i < b * k; ++i) wanted[static_cast<size_t>(nbr[i])] = 1;
+    }
+    std::vector<int64_t> support;
+    for (int64_t i = 0; i < n; ++i)
+      if (wanted[static_cast<size_t>(i)]) support.push_back(i);
+    std::vector<float> part(support.size() * 3);
+    merge_fast(index, support.data(), static_cast<int64_t>(support.size()), part.data(), fast,
+               control, total);
+    for (size_t i = 0; i < support.size(); ++i)
+      std::copy_n(&part[i * 3], 3, &merged[static_cast<size_t>(support[i]) * 3]);
+  }
+  control.check();
+  smooth_normals(index, merged.data(), queries, count,
+                 SmoothingOptions{k, fast.smoothing_angle_scale}, normals, options_.threads,
+                 &control);
+}
+
+void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t count,
+                        float* normals, const FastOptions& fast, RunControl& control,
+                        int64_t progress_total) const {
   const int64_t n = index.cloud().size();
   const int p = model_->patch_size();
   const int m = model_->point_normals();
@@ -166,8 +208,8 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
       }
     }
     // Progress in target points, proportional to the seeds done.
-    const int64_t done_before = start * total / n_seeds;
-    const int64_t done_after = (start + b) * total / n_seeds;
+    const int64_t done_before = start * progress_total / n_seeds;
+    const int64_t done_after = (start + b) * progress_total / n_seeds;
     control.add_done(done_after - done_before);
   }
 

@@ -27,6 +27,14 @@ class Cloud:
         return_neighbors: bool = False,
         threads: int = 1,
     ) -> tuple[npt.NDArray[np.generic], ...]: ...
+    def smooth_normals(
+        self,
+        normals: npt.NDArray[np.float32],
+        queries: npt.NDArray[np.int64] | None = None,
+        neighbors: int = 64,
+        angle_scale: float = 0.1,
+        threads: int = 1,
+    ) -> npt.NDArray[np.float32]: ...
 
 class Model:
     @staticmethod
@@ -66,4 +74,6 @@ class Engine:
         progress: Callable[[int, int], None] | None = None,
         coverage: int = 1,
         reach_fraction: float = 1.0,
+        smoothing: int = 0,
+        smoothing_angle_scale: float = 0.1,
     ) -> npt.NDArray[np.float32]: ...

@@ -67,7 +67,7 @@ import numpy as np
 
 from . import scene
 from ._validation import as_viewpoint, check_mode
-from .engine import DEFAULT_FAST_COVERAGE, Engine
+from .engine import DEFAULT_FAST_COVERAGE, DEFAULT_FAST_SMOOTHING, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -198,6 +198,7 @@ def process_tiles(
     independent: bool = False,
     fast_coverage: int = DEFAULT_FAST_COVERAGE,
     scratch_dir: str | os.PathLike[str] | None = None,
+    fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
 ) -> Summary:
     """Normals of LAS/LAZ tiles: ``OUTPUT_DIR/<input name>`` per input, every dimension kept
     and float32 ``NormalX/Y/Z`` added (as :func:`hsurf.scene.process_las` writes them).
@@ -227,6 +228,8 @@ def process_tiles(
         scratch_dir: where tasks spill their points (default: ``.hsurf/run-*`` in
             `output_dir`; a node-local disk is faster on a cluster).
         fast_coverage: in fast mode, patches covering each point (see :class:`Engine`).
+        fast_smoothing: in fast mode, neighbours of the normals' smoothing (see
+            :class:`Engine`; 0: none).
     Returns:
         A :class:`Summary`; failures are listed there, not raised.
     Raises:
@@ -246,7 +249,7 @@ def process_tiles(
     work = out / WORK_FOLDER
     for sub in ("done", "parts"):
         (work / sub).mkdir(parents=True, exist_ok=True)
-    model_ref, mode = _model_reference(model, work, mode, fast_coverage)
+    model_ref, mode = _model_reference(model, work, mode, fast_coverage, fast_smoothing)
     options["mode"] = mode
 
     files, failed = _build_index(paths)
@@ -260,7 +263,7 @@ def process_tiles(
         "model": model_ref,
         "engine": {"threads": int(threads_per_worker),
                    "memory_budget_mb": float(memory_budget_mb) / 4, "mode": mode,
-                   "fast_coverage": int(fast_coverage)},
+                   "fast_coverage": int(fast_coverage), "fast_smoothing": int(fast_smoothing)},
         "memory_budget_mb": float(memory_budget_mb),
         "options": options,
         "independent": bool(independent),
@@ -329,6 +332,7 @@ def _check_names(paths: list[Path], out: Path) -> None:
 
 def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
                      mode: str, fast_coverage: int = DEFAULT_FAST_COVERAGE,
+                     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
                      ) -> tuple[dict[str, Any], str]:
     """``{"path": str | None, "sha256": hex}`` and the mode `mode` resolves to for this model
     ("auto" becomes "fast" or "per-point"); validates the model (and `mode`) on the client."""
@@ -342,9 +346,9 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
             data = source.read_bytes()
         except OSError as exc:
             raise ModelError(f"{source}: cannot read the model: {exc}") from exc
-    # A bad model (or mode, or coverage) fails here, once.
+    # A bad model (or mode, coverage or smoothing) fails here, once.
     resolved = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
-                      fast_coverage=fast_coverage).mode
+                      fast_coverage=fast_coverage, fast_smoothing=fast_smoothing).mode
     digest = hashlib.sha256(data).hexdigest()
     if model is None:
         path = None  # each worker's own shipped model, checked against the hash
@@ -427,6 +431,7 @@ def _fingerprint(context: dict[str, Any], f: dict[str, Any],
     return {"format": _FORMAT, "input": f["path"], "stat": f["stat"], "points": f["points"],
             "model": context["model"]["sha256"], "options": context["options"],
             "fast_coverage": context["engine"].get("fast_coverage", 2),
+            "fast_smoothing": context["engine"].get("fast_smoothing", 0),
             "independent": context["independent"], "cells": cells}
 
 
@@ -812,8 +817,9 @@ def _engine(context: dict[str, Any]) -> tuple[Engine, int]:
 
     model, options = context["model"], context["engine"]
     coverage = int(options.get("fast_coverage", 2))
+    smoothing = int(options.get("fast_smoothing", 0))
     key = (model["sha256"], options["threads"], options["memory_budget_mb"], options["mode"],
-           coverage)
+           coverage, smoothing)
     with _LOCK:
         if key not in _ENGINES:
             path = Path(model["path"]) if model["path"] else default_model_path()
@@ -828,7 +834,8 @@ def _engine(context: dict[str, Any]) -> tuple[Engine, int]:
                 _ENGINES.pop(next(iter(_ENGINES)))
             _ENGINES[key] = Engine(data, threads=options["threads"],
                                    memory_budget_mb=options["memory_budget_mb"],
-                                   mode=options["mode"], fast_coverage=coverage)
+                                   mode=options["mode"], fast_coverage=coverage,
+                                   fast_smoothing=smoothing)
             _LOADS[key] = _LOADS.get(key, 0) + 1
         return _ENGINES[key], _LOADS[key]
 

@@ -22,6 +22,15 @@ DEFAULT_MEMORY_BUDGET_MB = 1024
 #: Default patches covering each point in fast mode (see :class:`Engine`).
 DEFAULT_FAST_COVERAGE = 1
 
+#: Default neighbours of fast mode's bilateral smoothing (see :class:`Engine`); 0 turns it off.
+DEFAULT_FAST_SMOOTHING = 64
+
+#: Largest fast_smoothing accepted.
+MAX_FAST_SMOOTHING = 1024
+
+#: Angle scale of fast mode's smoothing, in units of 1 - |cos| (cpp/include/hsurf/smoothing.hpp).
+_SMOOTHING_ANGLE_SCALE = 0.1
+
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
 
@@ -44,6 +53,10 @@ class Engine:
             (1 <= fast_coverage <= M).
         fast_reach: in fast mode, the share (0, 1] of the M nearest points of a patch it
             predicts for.
+        fast_smoothing: in fast mode, k for the bilateral smoothing of the merged normals:
+            each becomes a weighted mean of its k nearest points' normals, the weights falling
+            with distance and with the angle between the normals, so that edges stay sharp.
+            0 (or 1) turns it off. With `indices`, their k nearest points are estimated too.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
@@ -64,6 +77,7 @@ class Engine:
         mode: str = "auto",
         fast_coverage: int = DEFAULT_FAST_COVERAGE,
         fast_reach: float = 1.0,
+        fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
@@ -72,8 +86,13 @@ class Engine:
             raise InputError(f"fast_coverage must be a positive integer, not {fast_coverage!r}")
         if not is_real(fast_reach) or not 0.0 < fast_reach <= 1.0:
             raise InputError(f"fast_reach must be in (0, 1], not {fast_reach!r}")
+        if isinstance(fast_smoothing, bool) or not isinstance(fast_smoothing, (int, np.integer)) \
+                or not 0 <= fast_smoothing <= MAX_FAST_SMOOTHING:
+            raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
+                             f"not {fast_smoothing!r}")
         self.fast_coverage = int(fast_coverage)
         self.fast_reach = float(fast_reach)
+        self.fast_smoothing = int(fast_smoothing)
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
@@ -213,7 +232,9 @@ class Engine:
                         user_progress(done * total // unique, total)
         normals = self._engine.estimate_fast(cloud._native, queries, progress,
                                              coverage=self.fast_coverage,
-                                             reach_fraction=self.fast_reach)
+                                             reach_fraction=self.fast_reach,
+                                             smoothing=self.fast_smoothing,
+                                             smoothing_angle_scale=_SMOOTHING_ANGLE_SCALE)
         return normals if inverse is None else normals[inverse]
 
     def run_patches(self, patches: np.ndarray) -> np.ndarray:
@@ -236,14 +257,15 @@ def estimate_normals(
     threads: int | None = None,
     mode: str = "auto",
     fast_coverage: int = DEFAULT_FAST_COVERAGE,
+    fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
 ) -> np.ndarray:
     """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`.
 
-    `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode` and `fast_coverage` are
-    as in :class:`Engine`.
+    `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode`, `fast_coverage` and
+    `fast_smoothing` are as in :class:`Engine`.
     """
-    return Engine(model=model, threads=threads, mode=mode,
-                  fast_coverage=fast_coverage).estimate(points, indices)
+    return Engine(model=model, threads=threads, mode=mode, fast_coverage=fast_coverage,
+                  fast_smoothing=fast_smoothing).estimate(points, indices)
 
 
 def runtime_info() -> dict[str, object]:

@@ -43,6 +43,10 @@ class Engine {
                      float* normals, const FastOptions& fast, RunControl& control) const;
 
  private:
+  /// estimate_fast() without smoothing; progress is reported in units of `progress_total`.
+  void merge_fast(const KnnIndex& index, const int64_t* queries, int64_t count, float* normals,
+                  const FastOptions& fast, RunControl& control, int64_t progress_total) const;
+
   std::shared_ptr<const Model> model_;
   EngineOptions options_;
   int64_t batch_size_;

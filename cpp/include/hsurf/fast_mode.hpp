@@ -11,6 +11,11 @@
 // contribution n from a seed at distance d with reach radius r (distance of the seed's
 // reach-th neighbour) has weight w = exp(-(d / r)^2 * 2) and is accumulated sign-free as
 // w * n n^T; the point's normal is the principal eigenvector of the sum.
+//
+// Smoothing. With `smoothing` = k > 1, the merged normals are then smoothed bilaterally over
+// each point's k nearest points (smoothing.hpp). For selected targets, fast mode first
+// estimates the targets and their k nearest points, so a target's result is what the whole
+// cloud's run would use at that point, up to the seeds chosen.
 #pragma once
 
 #include <cstdint>
@@ -25,6 +30,8 @@ struct FastOptions {
   int coverage = 1;         ///< minimum number of seeds whose reach covers each point
   double reach_fraction = 1.0;  ///< reach = round(reach_fraction * M), at least 1
   uint64_t order_seed = 0x5eed;  ///< seed of the visiting order
+  int smoothing = 0;             ///< neighbours of the bilateral smoothing; 0 or 1: none
+  float smoothing_angle_scale = 0.1f;  ///< SmoothingOptions::angle_scale
 };
 
 /// Seeds (cloud indices) covering `targets` (all points when null) under the rule above.

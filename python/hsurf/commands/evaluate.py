@@ -12,7 +12,7 @@ HELP = "evaluate a model against PCA on a PCPNet-format folder and list files"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..engine import MODES
+    from ..engine import DEFAULT_FAST_SMOOTHING, MODES
 
     parser.add_argument("folder", type=Path, help="PCPNet-format folder (.xyz, .normals, .pidx)")
     parser.add_argument("--lists", nargs="+", required=True, metavar="LIST",
@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=MODES, default="auto",
                         help="engine mode on the query points (default auto: fast when the "
                              "model has a point head; see hsurf normals --mode)")
+    parser.add_argument("--fast-smoothing", type=int, default=DEFAULT_FAST_SMOOTHING,
+                        metavar="K", help="fast mode's smoothing neighbours (see hsurf normals; "
+                                          "0: none)")
     parser.add_argument("--pca-k", nargs="+", type=int, default=[32, 64, 128], metavar="K",
                         help="PCA neighbourhood sizes shown beside the model (default: 32 64 128)")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON")
@@ -67,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     if wants_plot and importlib.util.find_spec("matplotlib") is None:
         return _fail("--plot and --heatmap need matplotlib: pip install 'hsurf[eval]'")
 
-    engine = Engine(model=args.model, threads=args.threads, mode=args.mode)
+    engine = Engine(model=args.model, threads=args.threads, mode=args.mode,
+                    fast_smoothing=args.fast_smoothing)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     options = dict(engine=engine, pca_k=args.pca_k, max_queries=args.max_queries,
                    seed=args.seed, threads=args.threads)

@@ -65,7 +65,12 @@ def _positive_float(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..engine import DEFAULT_FAST_COVERAGE, DEFAULT_MEMORY_BUDGET_MB, MODES
+    from ..engine import (
+        DEFAULT_FAST_COVERAGE,
+        DEFAULT_FAST_SMOOTHING,
+        DEFAULT_MEMORY_BUDGET_MB,
+        MODES,
+    )
 
     parser.add_argument("input", type=Path, nargs="+",
                         help="point cloud: .xyz .txt .pts .csv .ply .las .laz .pcd .npy .bin; "
@@ -113,6 +118,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"fast mode: patches covering each point (default "
                              f"{DEFAULT_FAST_COVERAGE}; 1 is about twice as fast and a little "
                              "less accurate, 2 a little more accurate)")
+    parser.add_argument("--fast-smoothing", type=_non_negative_int,
+                        default=DEFAULT_FAST_SMOOTHING, metavar="K",
+                        help=f"fast mode: bilateral smoothing of the normals over each point's "
+                             f"K nearest points, edges kept (default {DEFAULT_FAST_SMOOTHING}; "
+                             "0: none)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary")
     tiles = parser.add_argument_group(
@@ -234,7 +244,8 @@ def _engine(args: argparse.Namespace):
     from ..engine import Engine
 
     engine = Engine(model=args.model, threads=args.threads, batch_size=args.batch_size,
-                    memory_budget_mb=args.memory_budget / 4, fast_coverage=args.fast_coverage)
+                    memory_budget_mb=args.memory_budget / 4, fast_coverage=args.fast_coverage,
+                    fast_smoothing=args.fast_smoothing)
     engine.mode = _resolve_mode(args, engine.has_fast_mode)
     return engine
 
@@ -318,7 +329,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
             inputs, args.output, model=args.model, scheduler=args.scheduler,
             workers=args.workers, threads_per_worker=args.threads or 1,
             memory_budget_mb=args.memory_budget, mode=mode, retries=args.retries,
-            fast_coverage=args.fast_coverage,
+            fast_coverage=args.fast_coverage, fast_smoothing=args.fast_smoothing,
             progress=progress, orient=None if method == "none" else method,
             viewpoint=args.viewpoint, split_points=args.split_points or DEFAULT_SPLIT_POINTS,
             independent=args.independent, scratch_dir=args.scratch,

@@ -1,0 +1,147 @@
+"""Bilateral smoothing of normals (cpp/include/hsurf/smoothing.hpp) and fast mode's use of it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hsurf
+
+from conftest import noisy_sphere
+from reference import angle_deg
+
+
+def reference_smoothing(cloud: hsurf.Cloud, normals: np.ndarray, queries: np.ndarray, k: int,
+                        scale: float) -> np.ndarray:
+    """The documented formula in float64, on the native kNN (same neighbours, same ties)."""
+    nbr, d2 = cloud.knn(queries, k)
+    d2 = d2.astype(np.float64)
+    own = normals[queries].astype(np.float64)
+    other = normals[nbr].astype(np.float64)
+    cos = np.einsum("ij,ikj->ik", own, other)
+    known = np.isfinite(cos)
+    cos = np.where(known, cos, 0.0)
+    w = np.exp(-2.0 * d2 / d2[:, -1:] - ((1.0 - np.abs(cos)) / scale) ** 2)
+    w = np.where(known, np.where(cos < 0, -w, w), 0.0)
+    out = np.einsum("ik,ikj->ij", w, np.where(known[..., None], other, 0.0))
+    with np.errstate(invalid="ignore"):  # rows of unknown normals: 0 / 0, set to NaN below
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+    out[~np.isfinite(own).all(axis=1)] = np.nan
+    return out
+
+
+def box_surface(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n points on the faces of the cube [-1, 1]^3 (float64) and their face normals."""
+    gen = np.random.default_rng(seed)
+    axis = gen.integers(0, 3, n)
+    side = gen.choice([-1.0, 1.0], n)
+    points = gen.uniform(-1.0, 1.0, (n, 3))
+    points[np.arange(n), axis] = side
+    normals = np.zeros((n, 3), dtype=np.float32)
+    normals[np.arange(n), axis] = side
+    return points, normals
+
+
+def perturbed(normals: np.ndarray, degrees: float, seed: int) -> np.ndarray:
+    """Unit normals tilted by about `degrees` in random directions, with random signs."""
+    gen = np.random.default_rng(seed)
+    tilted = normals + np.radians(degrees) * gen.normal(size=normals.shape)
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    return (tilted * gen.choice([-1.0, 1.0], (len(normals), 1))).astype(np.float32)
+
+
+def test_smoothing_follows_its_formula():
+    points, exact = noisy_sphere(3000, seed=11, noise=0.01)
+    cloud = hsurf.Cloud(points)
+    normals = perturbed(exact, 15.0, seed=12)
+    normals[[5, 77, 400]] = np.nan  # unknown normals: skipped as neighbours, NaN as results
+    everything = np.arange(len(points))
+    for k, scale in ((16, 0.1), (64, 0.3), (5000, 0.05)):  # k above the cloud size: all points
+        got = cloud._native.smooth_normals(normals, None, k, scale, 2)
+        want = reference_smoothing(cloud, normals, everything, min(k, len(points)), scale)
+        assert np.isnan(got[[5, 77, 400]]).all()
+        finite = np.isfinite(want).all(axis=1)
+        assert finite.sum() == len(points) - 3
+        np.testing.assert_allclose(got[finite], want[finite], atol=2e-5)
+    some = np.array([3, 5, 2999, 3], dtype=np.int64)
+    got = cloud._native.smooth_normals(normals, some, 16, 0.1, 1)
+    np.testing.assert_allclose(got, reference_smoothing(cloud, normals, some, 16, 0.1),
+                               atol=2e-5)
+    np.testing.assert_array_equal(cloud._native.smooth_normals(normals, None, 1, 0.1, 1),
+                                  normals)  # k = 1: unchanged
+
+
+def test_smoothing_removes_noise_and_keeps_edges():
+    points, exact = box_surface(30000, seed=13)
+    cloud = hsurf.Cloud(points)
+    noisy = perturbed(exact, 10.0, seed=14)
+    smoothed = cloud._native.smooth_normals(noisy, None, 64, 0.1, 2)
+    blurred = cloud._native.smooth_normals(noisy, None, 64, 1e3, 2)  # no angle weight
+    edge_gap = np.sort(1.0 - np.abs(points), axis=1)[:, 1]  # distance to the nearest edge
+    near = edge_gap < 0.02
+    before, after = angle_deg(noisy, exact), angle_deg(smoothed, exact)
+    assert np.sqrt(np.mean(after[~near] ** 2)) < 0.5 * np.sqrt(np.mean(before[~near] ** 2))
+    # Beside an edge a plain mean mixes the two faces; the angle weight keeps them apart.
+    # (measured: median 11.6 degrees before, 21.7 after a plain mean, 4.1 after smoothing)
+    blur = angle_deg(blurred, exact)[near]
+    assert np.median(blur) > 15.0
+    assert np.median(after[near]) < 0.5 * np.median(before[near]) < 0.5 * np.median(blur)
+
+
+def test_smoothing_rejects_bad_options():
+    points, exact = noisy_sphere(500, seed=15)
+    cloud = hsurf.Cloud(points)._native
+    with pytest.raises(hsurf.InputError, match="angle_scale"):
+        cloud.smooth_normals(exact, None, 16, 0.0, 1)
+    with pytest.raises(hsurf.InputError, match="neighbors"):
+        cloud.smooth_normals(exact, None, -1, 0.1, 1)
+    with pytest.raises(hsurf.InputError, match="shape"):
+        cloud.smooth_normals(exact[:10], None, 16, 0.1, 1)
+
+
+pytest.importorskip("onnx")
+from hsurf.testing import constant_normal_model  # noqa: E402
+
+P, M = 64, 16
+
+
+@pytest.fixture(scope="module")
+def fast_model():
+    return constant_normal_model(P, point_normals=M)
+
+
+def test_fast_mode_smooths_its_merged_normals(fast_model):
+    points, _ = noisy_sphere(6000, seed=16, noise=0.02)
+    cloud = hsurf.Cloud(points)
+    merged = hsurf.Engine(fast_model, mode="fast", fast_smoothing=0, threads=2).estimate(cloud)
+    engine = hsurf.Engine(fast_model, mode="fast", fast_smoothing=32, threads=2)
+    assert engine.fast_smoothing == 32
+    everything = np.arange(len(points))
+    np.testing.assert_allclose(engine.estimate(cloud),
+                               reference_smoothing(cloud, merged, everything, 32, 0.1),
+                               atol=2e-5)
+    assert angle_deg(engine.estimate(cloud), merged).max() > 0.5  # smoothing changed them
+    # Selected points: fast mode runs on them and their 32 nearest, then smooths them.
+    idx = np.arange(0, 6000, 97)
+    support = np.unique(cloud.knn(idx, 32)[0])
+    partial = np.full((len(points), 3), np.nan, dtype=np.float32)
+    partial[support] = hsurf.Engine(fast_model, mode="fast", fast_smoothing=0,
+                                    threads=2).estimate(cloud, support)
+    np.testing.assert_allclose(engine.estimate(cloud, idx),
+                               reference_smoothing(cloud, partial, idx, 32, 0.1), atol=2e-5)
+    calls = []
+    engine.estimate(cloud, idx, progress=lambda done, total: calls.append((done, total)))
+    assert calls[-1] == (len(idx), len(idx))
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "8", 1025])
+def test_fast_smoothing_must_be_a_small_non_negative_integer(fast_model, value):
+    with pytest.raises(hsurf.InputError, match="fast_smoothing"):
+        hsurf.Engine(fast_model, fast_smoothing=value)
+
+
+def test_per_point_mode_does_not_smooth(fast_model):
+    points, _ = noisy_sphere(3000, seed=17, noise=0.02)
+    a = hsurf.Engine(fast_model, mode="per-point", fast_smoothing=0).estimate(points)
+    b = hsurf.Engine(fast_model, mode="per-point", fast_smoothing=64).estimate(points)
+    np.testing.assert_array_equal(a, b)
