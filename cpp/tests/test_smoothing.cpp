@@ -1,0 +1,79 @@
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <limits>
+#include <random>
+#include <vector>
+
+#include "hsurf/errors.hpp"
+#include "hsurf/smoothing.hpp"
+#include "test_helpers.hpp"
+
+namespace {
+
+// Two faces meeting at a right-angle edge along the y axis: x = 0 (normal x) for z > 0 and
+// z = 0 (normal z) for x > 0; `noise` radians of random tilt on the given normals.
+struct Fold {
+  std::vector<double> xyz;
+  std::vector<float> exact, noisy;
+};
+
+Fold make_fold(int n, double noise, unsigned seed) {
+  std::mt19937 gen(seed);
+  std::uniform_real_distribution<double> u(0.0, 1.0);
+  std::normal_distribution<double> g(0.0, noise);
+  Fold f;
+  for (int i = 0; i < n; ++i) {
+    const bool wall = i % 2 == 0;
+    const double a = u(gen), y = u(gen);
+    f.xyz.insert(f.xyz.end(), {wall ? 0.0 : a, y, wall ? a : 0.0});
+    const float nx = wall ? 1.0f : 0.0f, nz = wall ? 0.0f : 1.0f;
+    f.exact.insert(f.exact.end(), {nx, 0.0f, nz});
+    float v[3] = {nx + float(g(gen)), float(g(gen)), nz + float(g(gen))};
+    const float len = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    const float sign = i % 3 == 0 ? -1.0f : 1.0f;  // unoriented input
+    f.noisy.insert(f.noisy.end(), {sign * v[0] / len, sign * v[1] / len, sign * v[2] / len});
+  }
+  return f;
+}
+
+double angle_deg(const float* a, const float* b) {
+  const double c = std::abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2]);
+  return std::acos(std::min(1.0, c)) * 180.0 / 3.14159265358979323846;
+}
+
+}  // namespace
+
+TEST_CASE("smoothing lowers the noise on both faces of an edge") {
+  const Fold f = make_fold(8000, 0.15, 3);
+  const hsurf::Cloud cloud = hsurf_test::make_cloud(f.xyz);
+  hsurf::KnnIndex index(cloud, 2);
+  std::vector<float> out(f.noisy.size());
+  hsurf::smooth_normals(index, f.noisy.data(), nullptr, cloud.size(), {64, 0.1f}, out.data(), 2);
+  double before = 0.0, after = 0.0;
+  for (int64_t i = 0; i < cloud.size(); ++i) {
+    before += angle_deg(&f.noisy[i * 3], &f.exact[i * 3]);
+    after += angle_deg(&out[i * 3], &f.exact[i * 3]);
+    CHECK(std::abs(std::hypot(out[i * 3], out[i * 3 + 1], out[i * 3 + 2]) - 1.0) < 1e-5);
+  }
+  CHECK(after < 0.5 * before);
+}
+
+TEST_CASE("smoothing skips unknown normals and leaves k = 1 unchanged") {
+  Fold f = make_fold(500, 0.1, 4);
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  f.noisy[30] = f.noisy[31] = f.noisy[32] = nan;  // point 10
+  const hsurf::Cloud cloud = hsurf_test::make_cloud(f.xyz);
+  hsurf::KnnIndex index(cloud);
+  const int64_t targets[] = {10, 11, 11};
+  std::vector<float> out(9);
+  hsurf::smooth_normals(index, f.noisy.data(), targets, 3, {16, 0.1f}, out.data(), 1);
+  CHECK(std::isnan(out[0]));
+  CHECK(std::isfinite(out[3]));
+  CHECK(out[3] == out[6]);
+  hsurf::smooth_normals(index, f.noisy.data(), targets + 1, 1, {1, 0.1f}, out.data(), 1);
+  CHECK(out[0] == f.noisy[33]);
+  CHECK_THROWS_AS(hsurf::smooth_normals(index, f.noisy.data(), nullptr, cloud.size(),
+                                        {16, 0.0f}, out.data(), 1),
+                  hsurf::InputError);
+}
