@@ -35,6 +35,15 @@ def pca_model_bytes():
     return make
 
 
+@pytest.fixture(scope="session")
+def fast_model():
+    """A contract model with a point head: patch size 64, M = 16 (tests of fast mode)."""
+    pytest.importorskip("onnx")
+    from hsurf.testing import constant_normal_model
+
+    return constant_normal_model(64, point_normals=16)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

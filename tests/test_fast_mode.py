@@ -13,12 +13,7 @@ from reference import angle_deg
 pytest.importorskip("onnx")
 from hsurf.testing import constant_normal_model  # noqa: E402
 
-P, M = 64, 16
-
-
-@pytest.fixture(scope="module")
-def fast_model():
-    return constant_normal_model(P, point_normals=M)
+P, M = 64, 16  # the conftest fast_model's patch size and point head
 
 
 def test_fast_mode_covers_every_point_and_follows_the_surface(fast_model):

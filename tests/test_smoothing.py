@@ -99,17 +99,6 @@ def test_smoothing_rejects_bad_options():
         cloud.smooth_normals(exact[:10], None, 16, 0.1, 1)
 
 
-pytest.importorskip("onnx")
-from hsurf.testing import constant_normal_model  # noqa: E402
-
-P, M = 64, 16
-
-
-@pytest.fixture(scope="module")
-def fast_model():
-    return constant_normal_model(P, point_normals=M)
-
-
 def test_fast_mode_smooths_its_merged_normals(fast_model):
     points, _ = noisy_sphere(6000, seed=16, noise=0.02)
     cloud = hsurf.Cloud(points)
