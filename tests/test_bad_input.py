@@ -463,6 +463,18 @@ def test_bad_engine_options(fast_bytes, kwargs):
         hsurf.Engine(fast_bytes, **kwargs)
 
 
+@pytest.mark.parametrize(("name", "value"), [
+    ("fast_coverage", 0), ("fast_coverage", 2.0), ("fast_reach", 0.0), ("fast_reach", "1"),
+    ("fast_smoothing", -1), ("fast_smoothing", 1025), ("fast_smoothing", True),
+])
+def test_fast_options_set_later_are_checked_too(fast_bytes, name, value):
+    engine = hsurf.Engine(fast_bytes, mode="fast")
+    before = getattr(engine, name)
+    with pytest.raises(hsurf.InputError, match=name):
+        setattr(engine, name, value)
+    assert getattr(engine, name) == before
+
+
 def test_fast_coverage_is_bounded_by_the_point_head(fast_bytes):
     assert hsurf.Engine(fast_bytes, mode="fast", fast_coverage=M).fast_coverage == M
     with pytest.raises(hsurf.InputError, match="fast_coverage = 9 must be at most"):

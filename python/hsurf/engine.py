@@ -81,18 +81,9 @@ class Engine:
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
-        if isinstance(fast_coverage, bool) or not isinstance(fast_coverage, (int, np.integer)) \
-                or fast_coverage < 1:
-            raise InputError(f"fast_coverage must be a positive integer, not {fast_coverage!r}")
-        if not is_real(fast_reach) or not 0.0 < fast_reach <= 1.0:
-            raise InputError(f"fast_reach must be in (0, 1], not {fast_reach!r}")
-        if isinstance(fast_smoothing, bool) or not isinstance(fast_smoothing, (int, np.integer)) \
-                or not 0 <= fast_smoothing <= MAX_FAST_SMOOTHING:
-            raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
-                             f"not {fast_smoothing!r}")
-        self.fast_coverage = int(fast_coverage)
-        self.fast_reach = float(fast_reach)
-        self.fast_smoothing = int(fast_smoothing)
+        self.fast_coverage = fast_coverage
+        self.fast_reach = fast_reach
+        self.fast_smoothing = fast_smoothing
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
@@ -129,6 +120,40 @@ class Engine:
             batch_size=int(batch_size or 0),
             memory_budget=min(int(memory_budget_mb * 2**20), 2**62),
         )
+
+    @property
+    def fast_coverage(self) -> int:
+        """Fast mode's minimum patches covering each point; settable (1 <= value <= M)."""
+        return self._fast_coverage
+
+    @fast_coverage.setter
+    def fast_coverage(self, value: int) -> None:
+        if not _is_int(value) or value < 1:
+            raise InputError(f"fast_coverage must be a positive integer, not {value!r}")
+        self._fast_coverage = int(value)
+
+    @property
+    def fast_reach(self) -> float:
+        """Fast mode's share (0, 1] of a patch's M nearest points it predicts for; settable."""
+        return self._fast_reach
+
+    @fast_reach.setter
+    def fast_reach(self, value: float) -> None:
+        if not is_real(value) or not 0.0 < value <= 1.0:
+            raise InputError(f"fast_reach must be in (0, 1], not {value!r}")
+        self._fast_reach = float(value)
+
+    @property
+    def fast_smoothing(self) -> int:
+        """Fast mode's smoothing neighbours (0: none); settable, 0 to MAX_FAST_SMOOTHING."""
+        return self._fast_smoothing
+
+    @fast_smoothing.setter
+    def fast_smoothing(self, value: int) -> None:
+        if not _is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
+            raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
+                             f"not {value!r}")
+        self._fast_smoothing = int(value)
 
     @property
     def patch_size(self) -> int:
@@ -248,6 +273,10 @@ class Engine:
                 f"patches must have shape (B, {self.patch_size}, 3), got {array.shape}"
             )
         return self._model.run(array)
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def estimate_normals(
