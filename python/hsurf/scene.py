@@ -91,7 +91,8 @@ def estimate_tiled(
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
     progress: Callable[[int, int], None] | None = None,
 ) -> np.ndarray:
-    """Normals of an in-memory cloud computed tile by tile; equal to ``engine.estimate(points)``.
+    """Normals of an in-memory cloud computed tile by tile; equal to ``engine.estimate(points)``
+    in per-point mode, close to it in fast mode (each tile chooses its own seeds).
 
     Args:
         engine: the :class:`~hsurf.Engine` to run.
