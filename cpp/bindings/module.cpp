@@ -7,7 +7,6 @@
 #include <pybind11/stl.h>
 
 #include <chrono>
-#include <cmath>
 #include <exception>
 #include <functional>
 #include <memory>
@@ -375,9 +374,6 @@ PYBIND11_MODULE(_engine, m) {
             FastOptions fast;
             fast.coverage = coverage;
             fast.reach_fraction = reach_fraction;
-            if (smoothing < 0) throw InputError("smoothing must be >= 0");
-            if (!(smoothing_angle_scale > 0.0f) || !std::isfinite(smoothing_angle_scale))
-              throw InputError("smoothing_angle_scale must be a positive number");
             fast.smoothing = smoothing;
             fast.smoothing_angle_scale = smoothing_angle_scale;
             return estimate_normals(

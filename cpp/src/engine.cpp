@@ -89,6 +89,9 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
                            float* normals, const FastOptions& fast, RunControl& control) const {
   const int64_t n = index.cloud().size();
   const int64_t total = queries ? count : n;
+  if (fast.smoothing < 0) throw InputError("fast mode: smoothing must be >= 0");
+  if (!(fast.smoothing_angle_scale > 0.0f) || !std::isfinite(fast.smoothing_angle_scale))
+    throw InputError("fast mode: smoothing_angle_scale must be a positive number");
   // Without smoothing, or where merge_fast() returns at once or throws.
   if (fast.smoothing <= 1 || total == 0 || n < model_->patch_size() ||
       model_->point_normals() <= 0) {

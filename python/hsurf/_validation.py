@@ -38,11 +38,16 @@ def check_threads(threads: int | None) -> int:
     """`threads` as an int in [1, MAX_THREADS]; None means all CPUs this process may use."""
     if threads is None:
         return min(default_threads(), MAX_THREADS)
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+    if not is_int(threads) or threads < 1:
         raise InputError(f"threads must be a positive integer, not {threads!r}")
     if threads > MAX_THREADS:
         raise InputError(f"threads = {threads} is more than the {MAX_THREADS} hsurf supports")
     return int(threads)
+
+
+def is_int(value: object) -> bool:
+    """Whether `value` is an integer (bool excluded)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def is_real(value: object) -> bool:

@@ -11,7 +11,7 @@ import numpy as np
 from . import _engine
 from ._runtime import ensure_runtime
 from ._validation import MODES as MODES  # re-exported: hsurf.engine.MODES
-from ._validation import as_indices, as_points, check_mode, check_threads, is_real
+from ._validation import as_indices, as_points, check_mode, check_threads, is_int, is_real
 from .cloud import Cloud
 from .errors import InputError, ModelError
 from .models import default_model_path
@@ -87,7 +87,7 @@ class Engine:
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
-            isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer))
+            not is_int(batch_size)
             or not 1 <= batch_size <= _MAX_BATCH
         ):
             raise InputError(f"batch_size must be a positive integer (at most {_MAX_BATCH}) or "
@@ -128,7 +128,7 @@ class Engine:
 
     @fast_coverage.setter
     def fast_coverage(self, value: int) -> None:
-        if not _is_int(value) or value < 1:
+        if not is_int(value) or value < 1:
             raise InputError(f"fast_coverage must be a positive integer, not {value!r}")
         self._fast_coverage = int(value)
 
@@ -150,7 +150,7 @@ class Engine:
 
     @fast_smoothing.setter
     def fast_smoothing(self, value: int) -> None:
-        if not _is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
+        if not is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
             raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
                              f"not {value!r}")
         self._fast_smoothing = int(value)
@@ -273,10 +273,6 @@ class Engine:
                 f"patches must have shape (B, {self.patch_size}, 3), got {array.shape}"
             )
         return self._model.run(array)
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 def estimate_normals(
