@@ -25,7 +25,7 @@ from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
-from hsurf.training.train import load_checkpoint
+from hsurf.training.train import checkpoint_stages, load_checkpoint
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
@@ -122,6 +122,31 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     head = "yes" if config.get("point_head") else "no"
     tc = state["train_config"]
     last_val = json.dumps({k: round(v, 2) for k, v in last.items() if isinstance(v, float)})
+    stages = checkpoint_stages(state)
+    stage_text = "\n".join(
+        f"  - from {st['from_patches']:,} patches (step {st['from_step']:,}): patch size "
+        f"{st['model_config']['patch_size']}, point head "
+        f"{'yes' if st['model_config'].get('point_head') else 'no'}, decay every "
+        f"{st['schedule']['decay_every_patches']:,} patches" for st in stages)
+    stage_val = ""
+    sizes = [st["model_config"]["patch_size"] for st in stages]
+    if len(set(sizes)) > 1:
+        stage_val = ("- Last validation at each patch size (same split, patch-frame RMSE: "
+                     "average, clean, 1.2 % noise):\n")
+        for size in dict.fromkeys(sizes):
+            rec = last_validation_at(state, stages, size)
+            if rec:
+                stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches: "
+                              f"{rec['average']:.2f}, {rec['clean']:.2f}, "
+                              f"{rec['noise_1.2%']:.2f}\n")
+        why = (f"training began at patch {sizes[0]}: for the same CPU time a smaller patch sees "
+               "more training patches. Every layer works per point or per (point, neighbour) "
+               "pair, so the same weights run at any patch size; the run went on at patch "
+               f"{sizes[-1]} from them, because a larger patch averages noise over more points "
+               "(validation of each stage under Training).")
+    else:
+        why = ("for the same CPU time a smaller patch sees more training patches and runs "
+               "faster.")
     speed = results["training_speed"]
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
@@ -141,9 +166,8 @@ the training run; nothing is typed in by hand).
 HSurf-Net (NeurIPS 2022) with patch size {config['patch_size']} (published: 700), kNN
 {config['knn']}, otherwise the published widths; point head: {head}
 (patch-to-patch "fast" mode). Configuration: `hsurf.config` in the file's metadata.
-Why this configuration: for the same CPU time a smaller patch sees more training patches and
-runs faster. Training steps measured by this script (batch 32, {speed['threads']} threads, bf16
-autocast as the run trains): {speed_text}.
+Why this configuration: {why} Training steps measured by this script (batch 32,
+{speed['threads']} threads, bf16 autocast as the run trains): {speed_text}.
 
 ## Training
 - Data: {json.dumps(state.get('data_description'))}
@@ -151,11 +175,14 @@ autocast as the run trains): {speed_text}.
   (seed {state['data_config']['val_seed']}: {state['data_config']['val_synthetic_shapes']} synthetic
   shapes plus {', '.join(state['data_config']['val_pcpnet'])}, each under every variant).
 - Steps: {state['step']:,}; patches seen: {state['patches_seen']:,}; batch
-  {tc['batch_size']}; Adam lr {tc['lr']} x {tc['lr_decay']} every
-  {tc['decay_every_patches']:,} patches.
+  {tc['batch_size']}; Adam, lr = {tc['lr']} x {tc['lr_decay']} ^ (patches seen // the stage's
+  decay period). Stages of the run (each went on from the previous one's weights; a run that
+  began before stages were recorded shows its first stage with the configuration it had then,
+  and earlier changes only in its `log.jsonl`):
+{stage_text}
 - Wall time of the optimisation steps: {hours:.2f} h on {state.get('hardware')}.
 - Last validation recorded by the run (patch-frame RMSE, degrees): {last_val}
-
+{stage_val}
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 {results['queries_per_shape_and_variant']} query points per shape and variant, through the native
 engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults `fast_coverage` =
@@ -173,6 +200,20 @@ The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours, the
 `hsurf fast` row.
 """
+
+
+def last_validation_at(state: dict, stages: list[dict], patch_size: int) -> dict | None:
+    """The last validation record the run made while training at `patch_size`: a record
+    belongs to the stage that had run up to its patch count."""
+    found = None
+    for rec in state.get("history") or []:
+        size = rec.get("patch_size")
+        if size is None:  # older records: find the stage by patch count
+            size = next(st for st in reversed(stages) if st["from_patches"] < rec["patches_seen"]
+                        or st is stages[0])["model_config"]["patch_size"]
+        if size == patch_size:
+            found = rec
+    return found
 
 
 def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True) -> dict:

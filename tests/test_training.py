@@ -194,6 +194,32 @@ def test_point_head_can_start_from_a_run_without_it(trained_run, tmp_path):
         torch.testing.assert_close(resumed.model.state_dict()[key], value)
 
 
+def test_resuming_with_another_patch_size_records_a_new_stage(trained_run, tmp_path):
+    """The layers are per point and per pair, so a run may go on at another patch size; the
+    checkpoint then lists both stages, each with where it began."""
+    from dataclasses import replace
+
+    run, trainer, _ = trained_run
+    assert trainer.stages == [{"from_step": 0, "from_patches": 0,
+                               "model_config": TINY.to_dict(),
+                               "schedule": trainer.stages[0]["schedule"]}]
+    same = Trainer(tmp_path / "same", TINY, trainer.train_config, DATA)
+    same.load(run / "weights.pt")
+    assert same.stages == trainer.stages
+    wider = replace(TINY, patch_size=48)
+    cfg = TrainConfig.from_dict({**trainer.train_config.to_dict(), "total_patches": 120})
+    grown = Trainer(tmp_path / "grown", wider, cfg, DATA)
+    grown.load(run / "checkpoint.pt")
+    for key, value in trainer.model.state_dict().items():
+        torch.testing.assert_close(grown.model.state_dict()[key], value)
+    grown.train(progress=False)
+    state = torch.load(tmp_path / "grown" / "weights.pt", weights_only=False)
+    assert [(s["from_patches"], s["model_config"]["patch_size"]) for s in state["stages"]] == [
+        (0, 32), (80, 48)]
+    assert state["stages"][1]["schedule"]["total_patches"] == 120
+    assert state["history"][-1]["patch_size"] == 48
+
+
 def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):
     import shutil
 

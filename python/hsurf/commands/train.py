@@ -16,7 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder with pcpnet_format/ and meshes/ (e.g. ../shared/data)")
     parser.add_argument("--patch-size", type=int, default=700)
     parser.add_argument("--model-config", default=None,
-                        help="JSON object of ModelConfig fields overriding the defaults")
+                        help="JSON object of ModelConfig fields overriding the defaults, or "
+                        "when resuming the checkpoint's (e.g. '{\"patch_size\": 512}': the "
+                        "weights fit any patch size; the run records a new stage)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--total-patches", type=int, default=None)
     parser.add_argument("--decay-every-patches", type=int, default=None)

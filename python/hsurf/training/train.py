@@ -8,7 +8,8 @@ is not a pass over a fixed set (the data is generated), so the schedule is state
 fraction (2/9) of its total budget.
 
 Checkpoints (``torch.save`` dicts, format ``hsurf-checkpoint-1``):
-- ``checkpoint.pt``: model, optimizer, step, patches seen, RNG states, configs, history;
+- ``checkpoint.pt``: model, optimizer, step, patches seen, RNG states, configs, history and
+  stages (each model configuration and schedule the run has had, with where it began);
 - ``weights.pt``: the same without optimizer and RNG, weights in float16 (small, committable).
 Either resumes training; from ``weights.pt`` the optimizer starts afresh.
 """
@@ -63,6 +64,12 @@ def point_sin_loss(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     """Mean |n_hat x n| over (B, M, 3) unit predictions and ground truths (unoriented)."""
     truth = torch.nn.functional.normalize(truth, dim=-1)
     return torch.linalg.vector_norm(torch.cross(pred, truth, dim=-1), dim=-1).mean()
+
+
+def _schedule(config: TrainConfig) -> dict:
+    """The fields of `config` that decide what is trained (all but threads and bookkeeping)."""
+    skip = {"threads", "val_every_patches", "log_every_steps", "checkpoint_every_minutes"}
+    return {k: v for k, v in config.to_dict().items() if k not in skip}
 
 
 def learning_rate(config: TrainConfig, patches_seen: int) -> float:
@@ -146,6 +153,9 @@ class Trainer:
         self.patches_seen = 0
         self.wall_seconds = 0.0
         self.history: list[dict] = []
+        #: the run's model configurations in order, each with the step and patch count at
+        #: which it began (a run resumed with another patch size or head adds a stage).
+        self.stages: list[dict] = [self._stage()]
         self.resumed_from: str | None = None
         self._stream: TrainingStream | None = None
         self._validation: ValidationSet | None = None
@@ -166,6 +176,7 @@ class Trainer:
             "wall_seconds": self.wall_seconds,
             "hardware": hardware_description(self.device),
             "history": self.history,
+            "stages": self.stages,
             "weights_only": weights_only,
         }
         if not weights_only:
@@ -195,12 +206,22 @@ class Trainer:
         self.patches_seen = int(state["patches_seen"])
         self.wall_seconds = float(state.get("wall_seconds", 0.0))
         self.history = list(state.get("history", []))
+        self.stages = checkpoint_stages(state)
+        last = self.stages[-1]
+        if (last["model_config"], last["schedule"]) != (self.model_config.to_dict(),
+                                                        _schedule(self.train_config)):
+            self.stages.append(self._stage())
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
         if "rng" in state:
             self.rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
         self.resumed_from = str(path)
+
+    def _stage(self) -> dict:
+        return {"from_step": self.step, "from_patches": self.patches_seen,
+                "model_config": self.model_config.to_dict(),
+                "schedule": _schedule(self.train_config)}
 
     # ----------------------------------------------------------------- training
     def log(self, record: dict) -> None:
@@ -214,6 +235,7 @@ class Trainer:
                 point_normals=self.model_config.num_out if self.model_config.point_head else 0)
         metrics = evaluate(self.model, self._validation, self.device)
         record = {"kind": "validation", "step": self.step, "patches_seen": self.patches_seen,
+                  "patch_size": self.model_config.patch_size,
                   "wall_seconds": round(self.wall_seconds, 1), **metrics}
         self.history.append(record)
         self.log(record)
@@ -297,6 +319,17 @@ class Trainer:
                 bar.close()
             self.save()
         return metrics
+
+
+def checkpoint_stages(state: dict) -> list[dict]:
+    """The stages of the run that wrote checkpoint dict `state` (see ``Trainer.stages``).
+
+    A checkpoint written before stages were recorded has one, from the start, with the
+    configuration it holds (earlier changes, if any, were not recorded).
+    """
+    return list(state.get("stages") or [
+        {"from_step": 0, "from_patches": 0, "model_config": state["model_config"],
+         "schedule": _schedule(TrainConfig.from_dict(state["train_config"]))}])
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict:
