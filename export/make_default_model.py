@@ -25,7 +25,7 @@ from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
-from hsurf.training.train import checkpoint_stages, load_checkpoint
+from hsurf.training.train import checkpoint_stages, last_validation_at, load_checkpoint
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
@@ -134,7 +134,7 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         stage_val = ("- Last validation at each patch size (same split, patch-frame RMSE: "
                      "average, clean, 1.2 % noise):\n")
         for size in dict.fromkeys(sizes):
-            rec = last_validation_at(state, stages, size)
+            rec = last_validation_at(state, size)
             if rec:
                 stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches: "
                               f"{rec['average']:.2f}, {rec['clean']:.2f}, "
@@ -200,20 +200,6 @@ The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours, the
 `hsurf fast` row.
 """
-
-
-def last_validation_at(state: dict, stages: list[dict], patch_size: int) -> dict | None:
-    """The last validation record the run made while training at `patch_size`: a record
-    belongs to the stage that had run up to its patch count."""
-    found = None
-    for rec in state.get("history") or []:
-        size = rec.get("patch_size")
-        if size is None:  # older records: find the stage by patch count
-            size = next(st for st in reversed(stages) if st["from_patches"] < rec["patches_seen"]
-                        or st is stages[0])["model_config"]["patch_size"]
-        if size == patch_size:
-            found = rec
-    return found
 
 
 def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True) -> dict:

@@ -21,7 +21,12 @@ from hsurf.training.dataset import (  # noqa: E402
 )
 from hsurf.training.loss import hsurf_loss  # noqa: E402
 from hsurf.training.model import HSurfNet  # noqa: E402
-from hsurf.training.train import TrainConfig, Trainer, learning_rate  # noqa: E402
+from hsurf.training.train import (  # noqa: E402
+    TrainConfig,
+    Trainer,
+    last_validation_at,
+    learning_rate,
+)
 
 TINY = ModelConfig(patch_size=32, knn=8, rpe_knn=8, la_channels=8, la_growth=8,
                    la_out_channels=32, shift_channels=(32, 64, 64), code_channels=(64, 32),
@@ -218,6 +223,22 @@ def test_resuming_with_another_patch_size_records_a_new_stage(trained_run, tmp_p
         (0, 32), (80, 48)]
     assert state["stages"][1]["schedule"]["total_patches"] == 120
     assert state["history"][-1]["patch_size"] == 48
+
+
+def test_last_validation_at_each_patch_size():
+    """Records carry their patch size; older ones are placed by the stage they fell in."""
+    stages = [{"from_step": 0, "from_patches": 0, "model_config": {"patch_size": 256}},
+              {"from_step": 10, "from_patches": 320, "model_config": {"patch_size": 512}}]
+    history = [{"patches_seen": 160}, {"patches_seen": 320}, {"patches_seen": 480},
+               {"patches_seen": 640, "patch_size": 512}, {"patches_seen": 800, "patch_size": 256}]
+    state = {"stages": stages, "history": history}
+    assert last_validation_at(state, 256) is history[4]
+    assert last_validation_at(state, 512) is history[3]
+    state["history"] = history[:3]
+    assert last_validation_at(state, 256) is history[1]  # at 320 the second stage had not begun
+    assert last_validation_at(state, 512) is history[2]
+    assert last_validation_at(state, 700) is None
+    assert last_validation_at({"stages": stages, "history": []}, 256) is None
 
 
 def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):

@@ -332,6 +332,23 @@ def checkpoint_stages(state: dict) -> list[dict]:
          "schedule": _schedule(TrainConfig.from_dict(state["train_config"]))}])
 
 
+def last_validation_at(state: dict, patch_size: int) -> dict | None:
+    """The last validation record in checkpoint dict `state` made while the run trained at
+    `patch_size`, or None. Records written before they carried ``patch_size`` belong to the
+    stage that had begun before their patch count."""
+    stages = checkpoint_stages(state)
+    found = None
+    for record in state.get("history") or []:
+        size = record.get("patch_size")
+        if size is None:
+            stage = next((st for st in reversed(stages)
+                          if st["from_patches"] < record["patches_seen"]), stages[0])
+            size = stage["model_config"]["patch_size"]
+        if size == patch_size:
+            found = record
+    return found
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> dict:
     """Loads a checkpoint dict and checks its format."""
     state = torch.load(path, map_location="cpu", weights_only=False)
