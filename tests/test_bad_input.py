@@ -481,6 +481,21 @@ def test_fast_coverage_is_bounded_by_the_point_head(fast_bytes):
         hsurf.Engine(fast_bytes, mode="fast", fast_coverage=M + 1)
 
 
+def test_default_coverage_fits_a_one_point_head(fast_bytes, sphere):
+    """The default coverage (2) is lowered to M for a model predicting M = 1 point; asked for
+    explicitly, 2 is an error naming the limit."""
+    from hsurf.engine import DEFAULT_FAST_COVERAGE
+
+    one = constant_normal_model(P, point_normals=1)
+    assert DEFAULT_FAST_COVERAGE == 2
+    engine = hsurf.Engine(one)
+    assert (engine.mode, engine.fast_coverage) == ("fast", 1)
+    assert np.isfinite(engine.estimate(sphere)).all()
+    assert hsurf.Engine(fast_bytes).fast_coverage == DEFAULT_FAST_COVERAGE
+    with pytest.raises(hsurf.InputError, match="fast_coverage = 2 must be at most"):
+        hsurf.Engine(one, fast_coverage=2)
+
+
 def test_huge_budget_is_accepted(model_bytes, sphere):
     engine = hsurf.Engine(model_bytes, memory_budget_mb=1e30)
     assert 1 <= engine.batch_size <= 4096

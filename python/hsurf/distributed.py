@@ -67,7 +67,7 @@ import numpy as np
 
 from . import scene
 from ._validation import as_viewpoint, check_mode
-from .engine import DEFAULT_FAST_COVERAGE, DEFAULT_FAST_SMOOTHING, Engine
+from .engine import DEFAULT_FAST_SMOOTHING, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -196,7 +196,7 @@ def process_tiles(
     viewpoint: object = None,
     split_points: int = DEFAULT_SPLIT_POINTS,
     independent: bool = False,
-    fast_coverage: int = DEFAULT_FAST_COVERAGE,
+    fast_coverage: int | None = None,
     scratch_dir: str | os.PathLike[str] | None = None,
     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
 ) -> Summary:
@@ -227,7 +227,8 @@ def process_tiles(
         independent: process every file as a scene of its own (no halo from other files).
         scratch_dir: where tasks spill their points (default: ``.hsurf/run-*`` in
             `output_dir`; a node-local disk is faster on a cluster).
-        fast_coverage: in fast mode, patches covering each point (see :class:`Engine`).
+        fast_coverage: in fast mode, patches covering each point (see :class:`Engine`; None:
+            its default).
         fast_smoothing: in fast mode, neighbours of the normals' smoothing (see
             :class:`Engine`; 0: none).
     Returns:
@@ -249,7 +250,8 @@ def process_tiles(
     work = out / WORK_FOLDER
     for sub in ("done", "parts"):
         (work / sub).mkdir(parents=True, exist_ok=True)
-    model_ref, mode = _model_reference(model, work, mode, fast_coverage, fast_smoothing)
+    model_ref, mode, fast_coverage = _model_reference(model, work, mode, fast_coverage,
+                                                      fast_smoothing)
     options["mode"] = mode
 
     files, failed = _build_index(paths)
@@ -331,11 +333,12 @@ def _check_names(paths: list[Path], out: Path) -> None:
 
 
 def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
-                     mode: str, fast_coverage: int = DEFAULT_FAST_COVERAGE,
+                     mode: str, fast_coverage: int | None = None,
                      fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
-                     ) -> tuple[dict[str, Any], str]:
-    """``{"path": str | None, "sha256": hex}`` and the mode `mode` resolves to for this model
-    ("auto" becomes "fast" or "per-point"); validates the model (and `mode`) on the client."""
+                     ) -> tuple[dict[str, Any], str, int]:
+    """``{"path": str | None, "sha256": hex}``, the mode `mode` resolves to for this model
+    ("auto" becomes "fast" or "per-point") and the fast coverage (None: the Engine's default
+    for it); validates the model (and `mode`) on the client."""
     from .models import default_model_path
 
     if isinstance(model, (bytes, bytearray, memoryview)):
@@ -347,8 +350,8 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
         except OSError as exc:
             raise ModelError(f"{source}: cannot read the model: {exc}") from exc
     # A bad model (or mode, coverage or smoothing) fails here, once.
-    resolved = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
-                      fast_coverage=fast_coverage, fast_smoothing=fast_smoothing).mode
+    engine = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
+                    fast_coverage=fast_coverage, fast_smoothing=fast_smoothing)
     digest = hashlib.sha256(data).hexdigest()
     if model is None:
         path = None  # each worker's own shipped model, checked against the hash
@@ -360,7 +363,7 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
         path = str(shipped)
     else:
         path = str(Path(model).resolve())
-    return {"path": path, "sha256": digest}, resolved
+    return {"path": path, "sha256": digest}, engine.mode, engine.fast_coverage
 
 
 def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFailure]]:

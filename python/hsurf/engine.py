@@ -20,7 +20,7 @@ from .models import default_model_path
 DEFAULT_MEMORY_BUDGET_MB = 1024
 
 #: Default patches covering each point in fast mode (see :class:`Engine`).
-DEFAULT_FAST_COVERAGE = 1
+DEFAULT_FAST_COVERAGE = 2
 
 #: Default neighbours of fast mode's bilateral smoothing (see :class:`Engine`); 0 turns it off.
 DEFAULT_FAST_SMOOTHING = 64
@@ -50,7 +50,8 @@ class Engine:
             fast when the model has a point head, else per-point; with the shipped model fast
             mode is both faster and more accurate, see its model card).
         fast_coverage: in fast mode, the minimum number of patches covering each point
-            (1 <= fast_coverage <= M).
+            (1 <= fast_coverage <= M); None: :data:`DEFAULT_FAST_COVERAGE`, or M if the
+            model's point head is smaller.
         fast_reach: in fast mode, the share (0, 1] of the M nearest points of a patch it
             predicts for.
         fast_smoothing: in fast mode, k for the bilateral smoothing of the merged normals:
@@ -75,13 +76,13 @@ class Engine:
         batch_size: int | None = None,
         memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
         mode: str = "auto",
-        fast_coverage: int = DEFAULT_FAST_COVERAGE,
+        fast_coverage: int | None = None,
         fast_reach: float = 1.0,
         fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
-        self.fast_coverage = fast_coverage
+        self.fast_coverage = DEFAULT_FAST_COVERAGE if fast_coverage is None else fast_coverage
         self.fast_reach = fast_reach
         self.fast_smoothing = fast_smoothing
         if device not in ("cpu", "cuda"):
@@ -111,6 +112,8 @@ class Engine:
             raise InputError(f"model must be a path, bytes or None, not {type(model).__name__}")
         self._model = native
         self.mode = mode
+        if fast_coverage is None and 0 < native.point_normals < self._fast_coverage:
+            self._fast_coverage = native.point_normals
         if self._mode == "fast" and self.fast_coverage > self._model.point_normals:
             raise InputError(f"fast_coverage = {self.fast_coverage} must be at most the model's "
                              f"point_normals ({self._model.point_normals})")
@@ -281,7 +284,7 @@ def estimate_normals(
     model: str | os.PathLike[str] | bytes | None = None,
     threads: int | None = None,
     mode: str = "auto",
-    fast_coverage: int = DEFAULT_FAST_COVERAGE,
+    fast_coverage: int | None = None,
     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
 ) -> np.ndarray:
     """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`.

@@ -113,11 +113,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "per-point mode with a note")
     parser.add_argument("--per-point", dest="mode", action="store_const", const="per-point",
                         help="same as --mode per-point")
-    parser.add_argument("--fast-coverage", type=_positive_int, default=DEFAULT_FAST_COVERAGE,
-                        metavar="N",
+    parser.add_argument("--fast-coverage", type=_positive_int, default=None, metavar="N",
                         help=f"fast mode: patches covering each point (default "
-                             f"{DEFAULT_FAST_COVERAGE}; 1 is about twice as fast and a little "
-                             "less accurate, 2 a little more accurate)")
+                             f"{DEFAULT_FAST_COVERAGE}, at most the model's point head; each "
+                             "step up costs about as much as coverage 1 again and is a little "
+                             "more accurate)")
     parser.add_argument("--fast-smoothing", type=_non_negative_int,
                         default=DEFAULT_FAST_SMOOTHING, metavar="K",
                         help=f"fast mode: bilateral smoothing of the normals over each point's "
