@@ -9,7 +9,8 @@ split: each variant's queries, estimated with ``indices``, so fast mode covers t
 neighbourhoods only) and prints each variant's RMSE, the average and its ratio to PCA k=128 on
 the same points.
 
-    python bench/fast_coverage.py [--coverage 1 2 3] [--repeats 2] [--threads 2] [--validation]
+    python bench/fast_coverage.py [--model M] [--coverage 1 2 3] [--demo-repeats 2]
+                                  [--threads 2] [--validation]
 """
 
 from __future__ import annotations
@@ -26,11 +27,12 @@ from hsurf.metrics import angle_errors, rmse
 from _data import SHARED_DATA
 
 
-def demo_scan(coverages: list[int], repeats: int, threads: int) -> None:
+def demo_scan(model: str | None, coverages: list[int], repeats: int, threads: int) -> None:
     scan = lidar_scan()
     cloud = hsurf.Cloud(scan.points, threads=threads)
     cloud.knn([0], 1)  # the KD-tree is built once, outside the timings
-    engines = {c: hsurf.Engine(threads=threads, mode="fast", fast_coverage=c) for c in coverages}
+    engines = {c: hsurf.Engine(model, threads=threads, mode="fast", fast_coverage=c)
+               for c in coverages}
     best = dict.fromkeys(coverages, float("inf"))
     error = {}
     for _ in range(repeats):
@@ -46,11 +48,12 @@ def demo_scan(coverages: list[int], repeats: int, threads: int) -> None:
               f"{n / best[c]:7.0f} points/s   time / coverage 1 = {best[c] / best[1]:.2f}")
 
 
-def validation(coverages: list[int], threads: int) -> None:
+def validation(model: str | None, coverages: list[int], threads: int) -> None:
     from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 
     items = validation_clouds(DataConfig(data_dir=str(SHARED_DATA)))
-    engines = {c: hsurf.Engine(threads=threads, mode="fast", fast_coverage=c) for c in coverages}
+    engines = {c: hsurf.Engine(model, threads=threads, mode="fast", fast_coverage=c)
+               for c in coverages}
     errors: dict[object, dict[str, list[float]]] = {}
     for item in items:
         cloud = hsurf.Cloud(item.points, threads=threads)
@@ -74,18 +77,19 @@ def validation(coverages: list[int], threads: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", help="ONNX model (default: the shipped one)")
     parser.add_argument("--coverage", type=int, nargs="+", default=[1, 2, 3])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--demo-repeats", type=int, default=2, help="0: skip the demo scan")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--validation", action="store_true",
                         help="also score the held-out split (needs ../shared/data)")
     args = parser.parse_args()
-    coverages = sorted(set(args.coverage) | {1})
-    demo_scan(coverages, args.repeats, args.threads)
+    if args.demo_repeats:  # coverage 1 is the baseline of the time ratio
+        demo_scan(args.model, sorted(set(args.coverage) | {1}), args.demo_repeats, args.threads)
     if args.validation:
         if not (SHARED_DATA / "pcpnet_format").is_dir():
             parser.error(f"--validation needs {SHARED_DATA / 'pcpnet_format'}")
-        validation(coverages, args.threads)
+        validation(args.model, sorted(set(args.coverage)), args.threads)
 
 
 if __name__ == "__main__":
