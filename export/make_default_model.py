@@ -25,7 +25,13 @@ from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
-from hsurf.training.train import checkpoint_stages, last_validation_at, load_checkpoint
+from hsurf.training.train import (
+    TrainConfig,
+    checkpoint_stages,
+    last_validation_at,
+    learning_rate,
+    load_checkpoint,
+)
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
@@ -126,8 +132,10 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     stage_text = "\n".join(
         f"  - from {st['from_patches']:,} patches (step {st['from_step']:,}): patch size "
         f"{st['model_config']['patch_size']}, point head "
-        f"{'yes' if st['model_config'].get('point_head') else 'no'}, decay every "
-        f"{st['schedule']['decay_every_patches']:,} patches" for st in stages)
+        f"{'yes' if st['model_config'].get('point_head') else 'no'}, learning rate "
+        f"{learning_rate(TrainConfig.from_dict(st['schedule']), st['from_patches']):.0e} "
+        f"at its start, decay every {st['schedule']['decay_every_patches']:,} patches"
+        for st in stages)
     stage_val = ""
     sizes = [st["model_config"]["patch_size"] for st in stages]
     if len(set(sizes)) > 1:
@@ -147,6 +155,15 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     else:
         why = ("for the same CPU time a smaller patch sees more training patches and runs "
                "faster.")
+    training = json.loads(meta["hsurf.training"])
+    if training.get("weights") == "average":
+        average = training["average"]
+        weights_text = (f"the run's exponential moving average of the weights, decay "
+                        f"{average['ema_decay']} per step (about the last "
+                        f"{1 / (1 - average['ema_decay']):,.0f} steps), kept since step "
+                        f"{average['since_step']:,}.")
+    else:
+        weights_text = "those of the last step."
     speed = results["training_speed"]
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
@@ -180,6 +197,7 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
   began before stages were recorded shows its first stage with the configuration it had then,
   and earlier changes only in its `log.jsonl`):
 {stage_text}
+- Weights: {weights_text}
 - Wall time of the optimisation steps: {hours:.2f} h on {state.get('hardware')}.
 - Last validation recorded by the run (patch-frame RMSE, degrees): {last_val}
 {stage_val}
@@ -238,6 +256,9 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, nargs="?")
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--name", default=None)
+    parser.add_argument("--weights", choices=("auto", "latest", "average"), default="auto",
+                        help="the run's weight average (auto: if it kept one) or the weights "
+                        "of its last step")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--fast-coverage", type=int, nargs="*", default=[DEFAULT_COVERAGE],
                         metavar="N", help="fast-mode rows at these coverages (none: no fast "
@@ -262,7 +283,8 @@ def main() -> None:
         return
     name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     output = MODELS / "default.onnx"
-    print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name))
+    print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name,
+                            weights=args.weights))
     results = measure(output, data_config, args.threads, settings)
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),

@@ -241,6 +241,83 @@ def test_last_validation_at_each_patch_size():
     assert last_validation_at({"stages": stages, "history": []}, 256) is None
 
 
+def test_weight_average_is_kept_resumed_validated_and_exported(trained_run, tmp_path):
+    from dataclasses import replace
+
+    from hsurf.training.export import export_checkpoint
+    from hsurf.training.train import load_checkpoint, model_from_checkpoint
+
+    run, trainer, _ = trained_run
+    decay = 0.5
+    cfg = TrainConfig.from_dict({**trainer.train_config.to_dict(), "total_patches": 112,
+                                 "ema_decay": decay, "val_every_patches": 16})
+    # The update rule, step by step, from the weights where averaging began.
+    probe = Trainer(tmp_path / "probe", TINY, cfg, DATA)
+    probe.load(run / "checkpoint.pt")
+    assert probe.stages[-1]["schedule"]["ema_decay"] == decay  # switching it on is a stage
+    start = {k: v.clone().float() for k, v in probe.model.state_dict().items()}
+    probe.update_average()
+    for key, value in probe.average.items():
+        torch.testing.assert_close(value.float(), start[key])
+    with torch.no_grad():
+        for param in probe.model.parameters():
+            param.add_(1.0)
+    probe.update_average()
+    name = next(k for k, _ in probe.model.named_parameters())
+    torch.testing.assert_close(probe.average[name], start[name] + (1 - decay))
+
+    first = Trainer(tmp_path / "a", TINY, cfg, DATA)
+    first.load(run / "checkpoint.pt")
+    metrics = first.train(progress=False)
+    since = trainer.step + 1  # the average starts from the weights after the first step
+    assert first.average_since_step == since
+    assert "average:average" in metrics and "average:clean" in metrics
+    latest = first.model.state_dict()
+    assert any(not torch.equal(first.average[k], latest[k].float()) for k in latest
+               if latest[k].is_floating_point())
+    for file in ("checkpoint.pt", "weights.pt"):
+        state = load_checkpoint(tmp_path / "a" / file)
+        assert state["average"] == {"ema_decay": decay, "since_step": since}
+        assert state["model_average"].keys() == state["model"].keys()
+
+    # Resuming keeps the average; "auto" exports it, "latest" the last step's weights.
+    resumed = Trainer(tmp_path / "b", TINY, TrainConfig.from_dict(
+        {**cfg.to_dict(), "total_patches": 120}), DATA)
+    resumed.load(tmp_path / "a" / "checkpoint.pt")
+    for key, value in first.average.items():
+        torch.testing.assert_close(resumed.average[key], value)
+    # ... but not into another model: at another patch size the average starts afresh.
+    grown = Trainer(tmp_path / "c", replace(TINY, patch_size=40), cfg, DATA)
+    grown.load(tmp_path / "a" / "checkpoint.pt")
+    assert grown.average is None
+    model, state = model_from_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    assert state["exported_weights"] == "average"
+    torch.testing.assert_close(model.state_dict()[name], first.average[name])
+    model, state = model_from_checkpoint(tmp_path / "a" / "checkpoint.pt", "latest")
+    torch.testing.assert_close(model.state_dict()[name], latest[name])
+    with pytest.raises(ValueError, match="no weight average"):
+        model_from_checkpoint(run / "checkpoint.pt", "average")
+    with pytest.raises(ValueError, match="weights must be one of"):
+        model_from_checkpoint(run / "checkpoint.pt", "mean")
+    out = tmp_path / "avg.onnx"
+    export_checkpoint(tmp_path / "a" / "checkpoint.pt", out, name="tiny-average")
+    training = __import__("json").loads(hsurf.Engine(out, threads=1).metadata["hsurf.training"])
+    assert training["weights"] == "average"
+    assert training["average"] == {"ema_decay": decay, "since_step": since}
+
+
+def test_resuming_an_unchanged_run_adds_no_stage(trained_run, tmp_path):
+    run, trainer, _ = trained_run
+    same = Trainer(tmp_path, TINY, trainer.train_config, DATA)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    # A checkpoint from before ema_decay existed: its stage lacks the field.
+    for stage in state["stages"]:
+        stage["schedule"].pop("ema_decay")
+    torch.save(state, tmp_path / "old.pt")
+    same.load(tmp_path / "old.pt")
+    assert len(same.stages) == 1
+
+
 def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):
     import shutil
 
@@ -258,3 +335,26 @@ def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):
     assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "96",
                      "--threads", "1", "--quiet"]) == 0
     assert load_checkpoint(tmp_path / "checkpoint.pt")["train_config"]["bf16"] is True
+
+
+def test_cli_resume_can_start_a_weight_average(trained_run, tmp_path):
+    import shutil
+
+    from hsurf import cli
+    from hsurf.training.train import load_checkpoint
+
+    run, _, _ = trained_run
+    shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    with pytest.raises(SystemExit, match="ema-decay"):
+        cli.main(["train", "--run-dir", str(tmp_path), "--ema-decay", "1.5", "--quiet"])
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88",
+                     "--ema-decay", "0.9", "--threads", "1", "--quiet"]) == 0
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["train_config"]["ema_decay"] == 0.9 and "model_average" in state
+    out = tmp_path / "latest.onnx"
+    assert cli.main(["export", str(tmp_path / "checkpoint.pt"), "-o", str(out),
+                     "--weights", "latest"]) == 0
+    import json
+
+    assert json.loads(hsurf.Engine(out, threads=1).metadata["hsurf.training"])["weights"] == \
+        "latest"

@@ -15,6 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=None,
                         help="real data for the parity check (default: a generated shape)")
     parser.add_argument("--name", default=None, help="hsurf.model_name to record")
+    parser.add_argument("--weights", choices=("auto", "latest", "average"), default="auto",
+                        help="the run's weight average (if it kept one: auto) or the weights "
+                        "of its last step")
     parser.add_argument("--chunk", type=int, default=1,
                         help="patches per step of the exported graph's loop (1, cache-friendly "
                              "on CPUs); 0 = one whole-batch graph (better on GPUs)")
@@ -24,5 +27,5 @@ def run(args: argparse.Namespace) -> int:
     from ..training.export import export_checkpoint
 
     print(export_checkpoint(args.checkpoint, args.output, data_dir=args.data, name=args.name,
-                            chunk=args.chunk))
+                            chunk=args.chunk, weights=args.weights))
     return 0

@@ -23,6 +23,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--total-patches", type=int, default=None)
     parser.add_argument("--decay-every-patches", type=int, default=None)
     parser.add_argument("--val-every-patches", type=int, default=None)
+    parser.add_argument("--ema-decay", type=float, default=None,
+                        help="keep an exponential moving average of the weights with this "
+                        "per-step decay, e.g. 0.999 (about the last 1,000 steps); exports use "
+                        "it; 0 turns it off; default: off for a new run, the run's setting "
+                        "when resuming")
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")

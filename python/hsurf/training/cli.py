@@ -49,6 +49,7 @@ def _run(args: argparse.Namespace) -> int:
             "decay_every_patches": args.decay_every_patches,
             "val_every_patches": args.val_every_patches,
             "bf16": getattr(args, "bf16", None),
+            "ema_decay": getattr(args, "ema_decay", None),
         }.items() if v is not None}
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **overrides,
                                               "threads": args.threads})
@@ -68,8 +69,12 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed,
             threads=args.threads,
             bf16=bool(getattr(args, "bf16", None)),
+            ema_decay=getattr(args, "ema_decay", None) or 0.0,
         )
         data_config = DataConfig(data_dir=data_dir)
+    if not 0.0 <= train_config.ema_decay < 1.0:
+        raise SystemExit(f"hsurf train: --ema-decay must be in [0, 1), not "
+                         f"{train_config.ema_decay}")
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
     if source is not None:
         trainer.load(source)

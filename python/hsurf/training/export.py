@@ -110,8 +110,12 @@ def measure_bytes_per_patch(model_path: Path, patch_size: int) -> int:
 
 def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathLike[str],
                       data_dir: str | os.PathLike[str] | None = None,
-                      name: str | None = None, chunk: int = DEFAULT_CHUNK) -> str:
+                      name: str | None = None, chunk: int = DEFAULT_CHUNK,
+                      weights: str = "auto") -> str:
     """Exports `checkpoint` to `output` after the parity check; returns a report (text).
+
+    `weights`: as in :func:`~hsurf.training.train.model_from_checkpoint` (by default the
+    run's weight average when it kept one); the summary in the metadata records the choice.
 
     `chunk`: patches per Scan iteration of the graph (>= 1), or 0 for a graph over the whole
     dynamic batch (better where large batches pay, e.g. on a GPU).
@@ -122,7 +126,7 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathL
 
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 0:
         raise InputError(f"chunk must be an integer >= 0, not {chunk!r}")
-    model, state = model_from_checkpoint(checkpoint)
+    model, state = model_from_checkpoint(checkpoint, weights)
     patch_size = int(state["model_config"]["patch_size"])
     point_head = bool(state["model_config"].get("point_head", 0))
     wrapper = _ContractWrapper(model).eval()
@@ -140,7 +144,10 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathL
             "hardware": state.get("hardware"),
             "data": state.get("data_description"),
             "last_validation": history[-1] if history else None,
+            "weights": state["exported_weights"],
         }
+        if state["exported_weights"] == "average":
+            summary["average"] = state["average"]  # its decay and the step it began at
         # At least the patch and its results (the RSS growth can round to 0 when chunked).
         floor = 4 * (3 * patch_size + 3 + patch_size // 4 * (4 if point_head else 1))
         bytes_per_patch = max(measure_bytes_per_patch(raw, patch_size), floor)

@@ -12,6 +12,14 @@ Checkpoints (``torch.save`` dicts, format ``hsurf-checkpoint-1``):
   stages (each model configuration and schedule the run has had, with where it began);
 - ``weights.pt``: the same without optimizer and RNG, weights in float16 (small, committable).
 Either resumes training; from ``weights.pt`` the optimizer starts afresh.
+
+Weight average. With ``ema_decay`` = d > 0 the run also keeps an exponential moving average of
+the weights (and BatchNorm statistics): after each step ``avg = d * avg + (1 - d) * weights``,
+started from the weights where averaging began. It averages over about 1 / (1 - d) recent
+steps, so the exported model depends less on where training stopped (at a small learning rate
+the validation error of consecutive checkpoints swings by several tenths of a degree). Both
+checkpoints hold it as ``model_average``; validation scores it too (``average:`` keys), and
+:func:`model_from_checkpoint` exports it when present.
 """
 
 from __future__ import annotations
@@ -50,6 +58,7 @@ class TrainConfig:
     threads: int = 2
     bf16: bool = False  #: bfloat16 autocast of the forward pass (CPU or CUDA)
     point_loss_weight: float = 1.0  #: weight of the point head's 0.1 * sin loss (if any)
+    ema_decay: float = 0.0  #: per-step decay of the weight average (0: none; see above)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -93,43 +102,38 @@ def hardware_description(device: torch.device) -> str:
 @torch.no_grad()
 def evaluate(model: HSurfNet, validation: ValidationSet, device: torch.device,
              batch_size: int = 64) -> dict[str, float]:
-    """Unoriented angle RMSE (degrees) per variant, and of the patch's PCA axis for reference."""
+    """Unoriented angle RMSE (degrees) per variant, and of the patch's PCA axis for reference;
+    with point normals in `validation`, also of the point head over each patch's M nearest
+    points (``points:`` keys). One forward pass per batch serves both."""
     was_training = model.training
     model.eval()
     out: dict[str, float] = {}
+    points: dict[str, float] = {}
     for name, (patches, normals) in validation.variants.items():
-        preds = []
+        preds, point_preds = [], []
         for start in range(0, len(patches), batch_size):
             chunk = torch.from_numpy(patches[start:start + batch_size]).to(device)
-            preds.append(model(chunk)[0].float().cpu().numpy())
-        pred = np.concatenate(preds)
-        cos = np.abs(np.sum(pred * normals, axis=1)) / (
-            np.linalg.norm(pred, axis=1) * np.linalg.norm(normals, axis=1))
-        out[name] = float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2)))
+            outputs = model(chunk)
+            preds.append(outputs[0].float().cpu().numpy())
+            if validation.point_normals:
+                point_preds.append(outputs[2].float().cpu().numpy())
+        out[name] = _rmse_degrees(np.concatenate(preds), normals)
         pca = np.degrees(np.arccos(np.clip(np.abs(normals[:, 2]), 0, 1)))
         out[f"pca_patch:{name}"] = float(np.sqrt(np.mean(pca**2)))
+        if validation.point_normals:
+            points[f"points:{name}"] = _rmse_degrees(np.concatenate(point_preds),
+                                                     validation.point_normals[name])
     out["average"] = float(np.mean([out[name] for name in validation.variants]))
-    if validation.point_normals:
-        out.update(_evaluate_points(model, validation, device, batch_size))
+    out.update(points)
     model.train(was_training)
     return out
 
 
-def _evaluate_points(model, validation, device, batch_size) -> dict[str, float]:
-    """RMSE of the point head over the M nearest points of each validation patch."""
-    out = {}
-    for name, (patches, _) in validation.variants.items():
-        truth = validation.point_normals[name]
-        preds = []
-        for start in range(0, len(patches), batch_size):
-            chunk = torch.from_numpy(patches[start:start + batch_size]).to(device)
-            preds.append(model(chunk)[2].float().cpu().numpy())
-        pred = np.concatenate(preds)
-        cos = np.abs(np.sum(pred * truth, axis=-1)) / (
-            np.linalg.norm(pred, axis=-1) * np.linalg.norm(truth, axis=-1))
-        out[f"points:{name}"] = float(
-            np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2)))
-    return out
+def _rmse_degrees(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Unoriented angle RMSE (degrees) between (..., 3) predictions and ground truths."""
+    cos = np.abs(np.sum(pred * truth, axis=-1)) / (
+        np.linalg.norm(pred, axis=-1) * np.linalg.norm(truth, axis=-1))
+    return float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2)))
 
 
 class Trainer:
@@ -157,6 +161,10 @@ class Trainer:
         #: which it began (a run resumed with another patch size or head adds a stage).
         self.stages: list[dict] = [self._stage()]
         self.resumed_from: str | None = None
+        #: the weight average (state_dict keys, float32) and the step at which it began
+        self.average: dict[str, torch.Tensor] | None = None
+        self.average_since_step: int | None = None
+        self._average_model: HSurfNet | None = None
         self._stream: TrainingStream | None = None
         self._validation: ValidationSet | None = None
 
@@ -179,6 +187,12 @@ class Trainer:
             "stages": self.stages,
             "weights_only": weights_only,
         }
+        if self.average is not None:
+            state["model_average"] = {
+                k: (v.half() if weights_only and v.is_floating_point() else v).cpu()
+                for k, v in self.average.items()}
+            state["average"] = {"ema_decay": self.train_config.ema_decay,
+                                "since_step": self.average_since_step}
         if not weights_only:
             state["optimizer"] = self.optimizer.state_dict()
             state["rng"] = {"numpy": self.rng.bit_generator.state,
@@ -208,9 +222,17 @@ class Trainer:
         self.history = list(state.get("history", []))
         self.stages = checkpoint_stages(state)
         last = self.stages[-1]
-        if (last["model_config"], last["schedule"]) != (self.model_config.to_dict(),
-                                                        _schedule(self.train_config)):
+        # (A stage recorded before a field existed holds the field's default.)
+        before = _schedule(TrainConfig.from_dict(last["schedule"]))
+        if (last["model_config"], before) != (self.model_config.to_dict(),
+                                              _schedule(self.train_config)):
             self.stages.append(self._stage())
+        # The average restarts when the model changes (a new head or patch size).
+        same_model = state["model_config"] == self.model_config.to_dict() and not missing
+        if "model_average" in state and self.train_config.ema_decay > 0 and same_model:
+            self.average = {k: v.float().to(self.device) if v.is_floating_point()
+                            else v.to(self.device) for k, v in state["model_average"].items()}
+            self.average_since_step = int(state["average"]["since_step"])
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
         if "rng" in state:
@@ -224,6 +246,24 @@ class Trainer:
                 "schedule": _schedule(self.train_config)}
 
     # ----------------------------------------------------------------- training
+    @torch.no_grad()
+    def update_average(self) -> None:
+        """One step of the weight average (a no-op when ``ema_decay`` is 0)."""
+        decay = self.train_config.ema_decay
+        if not decay > 0:
+            return
+        current = self.model.state_dict()
+        if self.average is None:
+            self.average = {k: v.detach().clone().float() if v.is_floating_point()
+                            else v.detach().clone() for k, v in current.items()}
+            self.average_since_step = self.step
+            return
+        for key, value in current.items():
+            if value.is_floating_point():
+                self.average[key].lerp_(value.float(), 1.0 - decay)
+            else:
+                self.average[key].copy_(value)
+
     def log(self, record: dict) -> None:
         with open(self.run_dir / "log.jsonl", "a") as handle:
             handle.write(json.dumps(record) + "\n")
@@ -234,6 +274,13 @@ class Trainer:
                 self.data_config, self.model_config.patch_size,
                 point_normals=self.model_config.num_out if self.model_config.point_head else 0)
         metrics = evaluate(self.model, self._validation, self.device)
+        if self.average is not None:
+            if self._average_model is None:
+                self._average_model = HSurfNet(self.model_config).to(self.device)
+            self._average_model.load_state_dict(self.average)
+            scores = evaluate(self._average_model, self._validation, self.device)
+            metrics.update({f"average:{k}": v for k, v in scores.items()
+                            if not k.startswith("pca_patch:")})
         record = {"kind": "validation", "step": self.step, "patches_seen": self.patches_seen,
                   "patch_size": self.model_config.patch_size,
                   "wall_seconds": round(self.wall_seconds, 1), **metrics}
@@ -290,6 +337,7 @@ class Trainer:
                 loss.backward()
                 self.optimizer.step()
                 self.step += 1
+                self.update_average()
                 self.patches_seen += len(patches)
                 self.wall_seconds += time.monotonic() - t0
                 running.append(loss_value)
@@ -357,11 +405,29 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict:
     return state
 
 
-def model_from_checkpoint(path: str | os.PathLike[str]) -> tuple[HSurfNet, dict]:
-    """The trained model (float32, eval mode) and the checkpoint dict."""
+#: Which weights of a checkpoint to use: the average when it has one, or either explicitly.
+WEIGHT_CHOICES = ("auto", "latest", "average")
+
+
+def model_from_checkpoint(path: str | os.PathLike[str],
+                          weights: str = "auto") -> tuple[HSurfNet, dict]:
+    """The trained model (float32, eval mode) and the checkpoint dict.
+
+    `weights`: ``"latest"`` (the weights of the last step), ``"average"`` (the run's weight
+    average; ValueError if it kept none) or ``"auto"`` (the average if there is one). The
+    returned dict's ``"exported_weights"`` says which was used.
+    """
+    if weights not in WEIGHT_CHOICES:
+        raise ValueError(f"weights must be one of {', '.join(WEIGHT_CHOICES)}, not {weights!r}")
     state = load_checkpoint(path)
+    has_average = "model_average" in state
+    if weights == "average" and not has_average:
+        raise ValueError(f"{path} has no weight average (the run trained with ema_decay 0)")
+    use_average = has_average and weights != "latest"
     model = HSurfNet(ModelConfig.from_dict(state["model_config"]))
+    source = state["model_average"] if use_average else state["model"]
     model.load_state_dict({k: v.float() if v.is_floating_point() else v
-                           for k, v in state["model"].items()})
+                           for k, v in source.items()})
     model.eval()
+    state["exported_weights"] = "average" if use_average else "latest"
     return model, state
