@@ -23,7 +23,7 @@ DEFAULT_MEMORY_BUDGET_MB = 1024
 DEFAULT_FAST_COVERAGE = 2
 
 #: Default neighbours of fast mode's bilateral smoothing (see :class:`Engine`); 0 turns it off.
-DEFAULT_FAST_SMOOTHING = 64
+DEFAULT_FAST_SMOOTHING = 128
 
 #: Largest fast_smoothing accepted.
 MAX_FAST_SMOOTHING = 1024
