@@ -57,6 +57,23 @@ def test_training_patches_are_the_engine_patches():
     np.testing.assert_allclose(np.einsum("bik,bk->bi", rot, local), world[q], atol=1e-5)
 
 
+def test_tuning_split_is_not_the_validation_split():
+    from hsurf.training.dataset import tuning_clouds, validation_clouds
+
+    tuning = tuning_clouds(DATA, shapes=2)
+    assert len(tuning) == 2 * len(VARIANTS)
+    assert {item.variant for item in tuning} == set(VARIANTS)
+    assert all(item.shape.startswith("synthetic:") for item in tuning)
+    again = tuning_clouds(DATA, shapes=2)
+    for a, b in zip(tuning, again):  # deterministic
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.queries, b.queries)
+    held_out = validation_clouds(DATA)
+    for item in tuning:
+        assert not any(item.points.shape == v.points.shape and np.allclose(item.points, v.points)
+                       for v in held_out)
+
+
 def test_validation_set_has_every_variant():
     val = build_validation_set(DATA, 32)
     assert set(val.variants) == set(VARIANTS)

@@ -206,6 +206,19 @@ def validation_clouds(config: DataConfig) -> list[ValidationCloud]:
     return out
 
 
+#: Seed of the tuning split (:func:`tuning_clouds`).
+TUNING_SEED = 777
+
+
+def tuning_clouds(config: DataConfig, shapes: int = 4) -> list[ValidationCloud]:
+    """A split for choosing inference settings (fast mode's smoothing, ...) without looking at
+    the validation split: `shapes` synthetic shapes from seed :data:`TUNING_SEED`, no PCPNet
+    shape, under every variant, `val_queries` queries each. Like the validation shapes, they
+    are generated from a seed of their own, which the training stream never uses."""
+    return validation_clouds(dataclasses.replace(
+        config, val_seed=TUNING_SEED, val_pcpnet=(), val_synthetic_shapes=shapes))
+
+
 def build_validation_set(config: DataConfig, patch_size: int,
                          point_normals: int = 0) -> ValidationSet:
     """Patches of :func:`validation_clouds`, grouped by variant.

@@ -1,0 +1,61 @@
+"""Accuracy of fast mode's smoothing per k, on the tuning split (not the validation split).
+
+How the default ``fast_smoothing`` was chosen. For each cloud of
+:func:`hsurf.training.dataset.tuning_clouds`, fast mode (the shipped model, the default
+coverage, no smoothing) merges normals once over the query points' 256 nearest points; the
+same merged normals are then smoothed at the queries with each k, so the rows differ only in k.
+Prints each variant's RMSE (degrees, mean over shapes) and the average per k.
+
+    python bench/smoothing_tuning.py [--k 0 32 64 96 128] [--shapes 4] [--model M]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import hsurf
+from hsurf.metrics import angle_errors, rmse
+
+from _data import SHARED_DATA
+
+
+def main() -> None:
+    from hsurf.training.dataset import VARIANTS, DataConfig, tuning_clouds
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--k", type=int, nargs="+", default=[0, 32, 64, 96, 128])
+    parser.add_argument("--shapes", type=int, default=4)
+    parser.add_argument("--model", help="ONNX model (default: the shipped one)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    support_k = 2 * max(max(args.k), 128)
+    items = tuning_clouds(DataConfig(data_dir=str(SHARED_DATA)), shapes=args.shapes)
+    engine = hsurf.Engine(args.model, threads=args.threads, mode="fast", fast_smoothing=0)
+    errors: dict[int, dict[str, list[float]]] = {k: {} for k in args.k}
+    start = time.perf_counter()
+    for item in items:
+        cloud = hsurf.Cloud(item.points, threads=args.threads)
+        queries = np.asarray(item.queries, dtype=np.int64)
+        neighbours, _ = cloud.knn(queries, min(support_k, len(item.points)))
+        support = np.unique(neighbours.reshape(-1))
+        merged = np.full((len(item.points), 3), np.nan, dtype=np.float32)
+        merged[support] = engine.estimate(cloud, indices=support)
+        truth = item.normals[queries]
+        for k in args.k:
+            normals = merged[queries] if k <= 1 else cloud._native.smooth_normals(
+                merged, queries, neighbors=k, angle_scale=0.1, threads=args.threads)
+            errors[k].setdefault(item.variant, []).append(rmse(angle_errors(normals, truth)))
+    print(f"tuning split: {args.shapes} synthetic shapes x {len(VARIANTS)} variants, "
+          f"{len(items[0].queries)} queries each; fast_coverage {engine.fast_coverage}; "
+          f"{time.perf_counter() - start:.0f} s")
+    print(f"{'k':>5s}" + "".join(f"{name:>13s}" for name in VARIANTS) + f"{'average':>10s}")
+    for k in args.k:
+        cols = [float(np.mean(errors[k][name])) for name in VARIANTS]
+        print(f"{k:5d}" + "".join(f"{c:13.2f}" for c in cols) + f"{np.mean(cols):10.3f}")
+
+
+if __name__ == "__main__":
+    main()
