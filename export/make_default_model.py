@@ -23,6 +23,7 @@ import hsurf
 from hsurf.engine import DEFAULT_FAST_COVERAGE as DEFAULT_COVERAGE
 from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
+from hsurf.training.config import WEIGHT_CHOICES
 from hsurf.training.dataset import VARIANTS, DataConfig, validation_clouds
 from hsurf.training.export import export_checkpoint
 from hsurf.training.train import (
@@ -256,7 +257,7 @@ def main() -> None:
     parser.add_argument("checkpoint", type=Path, nargs="?")
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--name", default=None)
-    parser.add_argument("--weights", choices=("auto", "latest", "average"), default="auto",
+    parser.add_argument("--weights", choices=WEIGHT_CHOICES, default="auto",
                         help="the run's weight average (auto: if it kept one) or the weights "
                         "of its last step")
     parser.add_argument("--threads", type=int, default=2)

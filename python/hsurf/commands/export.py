@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=None,
                         help="real data for the parity check (default: a generated shape)")
     parser.add_argument("--name", default=None, help="hsurf.model_name to record")
-    parser.add_argument("--weights", choices=("auto", "latest", "average"), default="auto",
+    from ..training.config import WEIGHT_CHOICES
+
+    parser.add_argument("--weights", choices=WEIGHT_CHOICES, default="auto",
                         help="the run's weight average (if it kept one: auto) or the weights "
                         "of its last step")
     parser.add_argument("--chunk", type=int, default=1,

@@ -11,6 +11,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+#: Which weights of a checkpoint to export: the run's average when it has one ("auto"), the
+#: last step's ("latest") or the average ("average"); see ``train.model_from_checkpoint``.
+WEIGHT_CHOICES = ("auto", "latest", "average")
+
 __all__ = ["ModelConfig"]
 
 

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import ModelConfig
+from .config import WEIGHT_CHOICES, ModelConfig
 from .dataset import DataConfig, TrainingStream, ValidationSet, build_validation_set
 from .loss import hsurf_loss
 from .model import HSurfNet
@@ -403,10 +403,6 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict:
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not an hsurf training checkpoint ({CHECKPOINT_FORMAT})")
     return state
-
-
-#: Which weights of a checkpoint to use: the average when it has one, or either explicitly.
-WEIGHT_CHOICES = ("auto", "latest", "average")
 
 
 def model_from_checkpoint(path: str | os.PathLike[str],
