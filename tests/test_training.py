@@ -354,16 +354,20 @@ def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):
     assert load_checkpoint(tmp_path / "checkpoint.pt")["train_config"]["bf16"] is True
 
 
-def test_cli_resume_can_start_a_weight_average(trained_run, tmp_path):
+def test_cli_resume_can_start_a_weight_average(trained_run, tmp_path, capsys):
     import shutil
 
     from hsurf import cli
-    from hsurf.training.train import load_checkpoint
+    from hsurf.training.train import TrainConfig, load_checkpoint
 
     run, _, _ = trained_run
     shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
-    with pytest.raises(SystemExit, match="ema-decay"):
-        cli.main(["train", "--run-dir", str(tmp_path), "--ema-decay", "1.5", "--quiet"])
+    for bad in ("1.5", "-0.1", "nan", "x"):
+        with pytest.raises(SystemExit):
+            cli.main(["train", "--run-dir", str(tmp_path), "--ema-decay", bad, "--quiet"])
+        assert f"--ema-decay: expected a number in [0, 1), got '{bad}'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
     assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88",
                      "--ema-decay", "0.9", "--threads", "1", "--quiet"]) == 0
     state = load_checkpoint(tmp_path / "checkpoint.pt")

@@ -9,6 +9,17 @@ NAME = "train"
 HELP = "train (or resume) a model; needs hsurf[train]"
 
 
+def _decay(text: str) -> float:
+    """An --ema-decay value: a number in [0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", type=Path, required=True,
                         help="folder for checkpoints and log.jsonl; resumes if it has one")
@@ -23,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--total-patches", type=int, default=None)
     parser.add_argument("--decay-every-patches", type=int, default=None)
     parser.add_argument("--val-every-patches", type=int, default=None)
-    parser.add_argument("--ema-decay", type=float, default=None,
+    parser.add_argument("--ema-decay", type=_decay, default=None,
                         help="keep an exponential moving average of the weights with this "
                         "per-step decay, e.g. 0.999 (about the last 1,000 steps); exports use "
                         "it; 0 turns it off; default: off for a new run, the run's setting "

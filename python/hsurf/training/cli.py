@@ -72,9 +72,6 @@ def _run(args: argparse.Namespace) -> int:
             ema_decay=getattr(args, "ema_decay", None) or 0.0,
         )
         data_config = DataConfig(data_dir=data_dir)
-    if not 0.0 <= train_config.ema_decay < 1.0:
-        raise SystemExit(f"hsurf train: --ema-decay must be in [0, 1), not "
-                         f"{train_config.ema_decay}")
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
     if source is not None:
         trainer.load(source)

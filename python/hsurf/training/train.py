@@ -60,6 +60,10 @@ class TrainConfig:
     point_loss_weight: float = 1.0  #: weight of the point head's 0.1 * sin loss (if any)
     ema_decay: float = 0.0  #: per-step decay of the weight average (0: none; see above)
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
