@@ -45,8 +45,8 @@ def main() -> None:
         merged[support] = engine.estimate(cloud, indices=support)
         truth = item.normals[queries]
         for k in args.k:
-            normals = merged[queries] if k <= 1 else cloud._native.smooth_normals(
-                merged, queries, neighbors=k, angle_scale=0.1, threads=args.threads)
+            normals = merged[queries] if k <= 1 else hsurf.smooth_normals(
+                cloud, merged, k=k, indices=queries)
             errors[k].setdefault(item.variant, []).append(rmse(angle_errors(normals, truth)))
     print(f"tuning split: {args.shapes} synthetic shapes x {len(VARIANTS)} variants, "
           f"{len(items[0].queries)} queries each; fast_coverage {engine.fast_coverage}; "

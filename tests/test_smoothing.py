@@ -99,6 +99,51 @@ def test_smoothing_rejects_bad_options():
         cloud.smooth_normals(exact[:10], None, 16, 0.1, 1)
 
 
+def test_public_smoothing_takes_any_normals_and_follows_the_formula():
+    points, exact = noisy_sphere(2000, seed=18, noise=0.01)
+    unit = perturbed(exact, 15.0, seed=19)
+    unit[[7, 8]] = np.nan
+    gen = np.random.default_rng(20)
+    scaled = unit.astype(np.float64) * gen.uniform(0.1, 50.0, (len(unit), 1))  # any length
+    scaled[9] = 0.0  # zero length: unknown, like NaN
+    unit[9] = np.nan
+    scaled[10] = unit[10].astype(np.float64) * 1e300  # no overflow
+    cloud = hsurf.Cloud(points)
+    everything = np.arange(len(points))
+    want = reference_smoothing(cloud, unit, everything, 24, 0.2)
+    for source in (points, cloud):
+        got = hsurf.smooth_normals(source, scaled, k=24, angle_scale=0.2)
+        assert got.dtype == np.float32 and got.shape == (len(points), 3)
+        assert np.isnan(got[[7, 8, 9]]).all()
+        finite = np.isfinite(want).all(axis=1)
+        np.testing.assert_allclose(got[finite], want[finite], atol=2e-5)
+    some = np.array([9, 0, 1999, 0])
+    np.testing.assert_allclose(hsurf.smooth_normals(points, scaled, k=24, indices=some,
+                                                    angle_scale=0.2), want[some], atol=2e-5)
+    assert hsurf.smooth_normals(points, scaled, indices=np.zeros(0, np.int64)).shape == (0, 3)
+    # The default is fast mode's smoothing; k = 1 only makes the normals unit length.
+    np.testing.assert_allclose(hsurf.smooth_normals(points, unit),
+                               reference_smoothing(cloud, unit, everything, 128, 0.1),
+                               atol=2e-5)
+    np.testing.assert_allclose(hsurf.smooth_normals(points, scaled, k=1), unit, atol=1e-6)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"normals": np.zeros((10, 3))}, r"shape \(500, 3\)"),
+    ({"normals": np.full((500, 3), "a")}, "real numbers"),
+    ({"normals": np.full((500, 3), np.inf)}, "infinite values in 500 row"),
+    ({"k": 0}, "k"), ({"k": 501}, "k"), ({"k": 2.5}, "k"),
+    ({"angle_scale": 0.0}, "angle_scale"), ({"angle_scale": float("nan")}, "angle_scale"),
+    ({"angle_scale": "0.1"}, "angle_scale"),
+    ({"indices": np.array([True, False])}, "boolean"), ({"indices": [500]}, "out of range"),
+])
+def test_public_smoothing_rejects_bad_input(change, message):
+    points, exact = noisy_sphere(500, seed=21)
+    args = {"normals": exact, **change}
+    with pytest.raises(hsurf.InputError, match=message):
+        hsurf.smooth_normals(points, **args)
+
+
 def test_fast_mode_smooths_its_merged_normals(fast_model):
     points, _ = noisy_sphere(6000, seed=16, noise=0.02)
     cloud = hsurf.Cloud(points)

@@ -15,6 +15,7 @@ from .errors import (
 from .io import read, write
 from .orient import orient_normals
 from .pca import pca_normals
+from .smoothing import smooth_normals
 
 __version__ = "0.1.0"
 
@@ -33,6 +34,7 @@ __all__ = [
     "orient_normals",
     "pca_normals",
     "read",
+    "smooth_normals",
     "write",
     "runtime_info",
 ]

@@ -29,7 +29,7 @@ DEFAULT_FAST_SMOOTHING = 128
 MAX_FAST_SMOOTHING = 1024
 
 #: Angle scale of fast mode's smoothing, in units of 1 - |cos| (cpp/include/hsurf/smoothing.hpp).
-_SMOOTHING_ANGLE_SCALE = 0.1
+SMOOTHING_ANGLE_SCALE = 0.1
 
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
@@ -262,7 +262,7 @@ class Engine:
                                              coverage=self.fast_coverage,
                                              reach_fraction=self.fast_reach,
                                              smoothing=self.fast_smoothing,
-                                             smoothing_angle_scale=_SMOOTHING_ANGLE_SCALE)
+                                             smoothing_angle_scale=SMOOTHING_ANGLE_SCALE)
         return normals if inverse is None else normals[inverse]
 
     def run_patches(self, patches: np.ndarray) -> np.ndarray:

@@ -1,0 +1,76 @@
+"""Bilateral smoothing of unoriented normals, the step fast mode ends with, for any normals."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validation import as_indices, is_real
+from .cloud import Cloud, _check_count
+from .engine import DEFAULT_FAST_SMOOTHING, SMOOTHING_ANGLE_SCALE
+from .errors import InputError
+
+
+def smooth_normals(
+    points: object,
+    normals: object,
+    k: int = DEFAULT_FAST_SMOOTHING,
+    indices: object = None,
+    angle_scale: float = SMOOTHING_ANGLE_SCALE,
+    threads: int | None = None,
+) -> np.ndarray:
+    """Each normal replaced by a weighted mean of its k nearest points' normals.
+
+    A neighbour's weight falls with its distance (relative to the k-th neighbour's) and with its
+    angle to the point's own normal, so normals across a sharp edge hardly mix; signs are
+    ignored (see cpp/include/hsurf/smoothing.hpp for the formula).
+
+    Args:
+        points: (N, 3) coordinates or a :class:`Cloud`.
+        normals: (N, 3) real normals of all points, any length and sign; a row with a NaN, or
+            of zero length, is unknown: it is not used and its result is NaN.
+        k: neighbourhood size (the point itself included), 1 <= k <= N; 1 returns the
+            normals unchanged (made unit length).
+        indices: optional (B,) indices of the points to smooth (all points use `normals`).
+        angle_scale: > 0, in units of 1 - |cos|: at 0.1 a neighbour 24 degrees away from the
+            point's normal counts half as much as a parallel one.
+    Returns:
+        (N, 3) or (B, 3) float32 unit normals.
+    Raises:
+        InputError: bad points, normals (shape, dtype, infinite values) or indices, k outside
+            [1, N], or angle_scale not a positive number.
+    """
+    cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
+    n = len(cloud)
+    unit = _unit_normals(normals, n)
+    queries = None if indices is None else as_indices(indices, n)
+    _check_count(k, "k", n)
+    if not is_real(angle_scale) or not np.isfinite(angle_scale) or angle_scale <= 0:
+        raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
+    if queries is not None and queries.size == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    if int(k) == 1:
+        return unit if queries is None else unit[queries]
+    return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
+                                        angle_scale=float(angle_scale), threads=cloud.threads)
+
+
+def _unit_normals(normals: object, n: int) -> np.ndarray:
+    """(n, 3) float32 unit rows of `normals`; NaN rows where unknown (NaN or zero length)."""
+    try:
+        array = np.asarray(normals)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"normals cannot be read as an array: {exc}") from exc
+    if array.shape != (n, 3):
+        raise InputError(f"normals must have shape ({n}, 3) like the points, got {array.shape}")
+    if array.dtype.kind not in "iuf":
+        raise InputError(f"normals must be real numbers, got dtype {array.dtype}")
+    unit = array.astype(np.float64)
+    if np.isinf(unit).any():
+        rows = np.flatnonzero(np.isinf(unit).any(axis=1))
+        raise InputError(f"normals contain infinite values in {rows.size} row(s), e.g. row "
+                         f"{rows[0]}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit /= np.abs(unit).max(axis=1, keepdims=True)  # no overflow in the norm of 1e300s
+        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    unit[~np.isfinite(unit).all(axis=1)] = np.nan  # NaN rows and zero rows
+    return unit.astype(np.float32)
