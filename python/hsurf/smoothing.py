@@ -33,6 +33,8 @@ def smooth_normals(
         indices: optional (B,) indices of the points to smooth (all points use `normals`).
         angle_scale: > 0, in units of 1 - |cos|: at 0.1 a neighbour 24 degrees away from the
             point's normal counts half as much as a parallel one.
+        threads: threads of the k-NN and the smoothing (default: all CPUs; a :class:`Cloud`
+            brings its own).
     Returns:
         (N, 3) or (B, 3) float32 unit normals.
     Raises:
