@@ -14,6 +14,7 @@ and the average; the first row is fast mode's default.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -84,26 +85,34 @@ def falloff(a: float) -> Weight:
     return lambda t, net: np.exp(-a * t * t)
 
 
-# name -> (coverage, turned copy too, merge weight of (d/r, network weight), k, angle scale,
-# smoothing passes)
-SETTINGS: dict[str, tuple[int, bool, Weight, int, float, int]] = {
-    "default (coverage 2, a = 2, k 128)": (2, False, falloff(2.0), 128, 0.1, 1),
-    "no smoothing": (2, False, falloff(2.0), 0, 0.1, 1),
-    "coverage 1": (1, False, falloff(2.0), 128, 0.1, 1),
-    "coverage 3": (3, False, falloff(2.0), 128, 0.1, 1),
-    "merge a = 0": (2, False, falloff(0.0), 128, 0.1, 1),
-    "merge a = 1": (2, False, falloff(1.0), 128, 0.1, 1),
-    "merge a = 4": (2, False, falloff(4.0), 128, 0.1, 1),
-    "x network weight": (2, False, lambda t, net: np.exp(-2 * t * t) * net, 128, 0.1, 1),
-    "x sqrt network weight": (2, False, lambda t, net: np.exp(-2 * t * t)
-                              * np.sqrt(np.maximum(net, 0)), 128, 0.1, 1),
-    "angle scale 0.05": (2, False, falloff(2.0), 128, 0.05, 1),
-    "angle scale 0.2": (2, False, falloff(2.0), 128, 0.2, 1),
-    "k 192": (2, False, falloff(2.0), 192, 0.1, 1),
-    "k 256": (2, False, falloff(2.0), 256, 0.1, 1),
-    "smoothed twice": (2, False, falloff(2.0), 128, 0.1, 2),
-    "k 64 three times": (2, False, falloff(2.0), 64, 0.1, 3),
-    "with turned copy": (2, True, falloff(2.0), 128, 0.1, 1),
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    coverage: int = 2
+    turned: bool = False  # also merge each patch's turned copy
+    weight: Weight = falloff(2.0)  # merge weight of (d / r, the network's point weight)
+    k: int = 128  # smoothing neighbours (0: none)
+    angle_scale: float = 0.1
+    passes: int = 1  # smoothing passes
+
+
+SETTINGS = {
+    "default (coverage 2, a = 2, k 128)": Setting(),
+    "no smoothing": Setting(k=0),
+    "coverage 1": Setting(coverage=1),
+    "coverage 3": Setting(coverage=3),
+    "merge a = 0": Setting(weight=falloff(0.0)),
+    "merge a = 1": Setting(weight=falloff(1.0)),
+    "merge a = 4": Setting(weight=falloff(4.0)),
+    "x network weight": Setting(weight=lambda t, net: np.exp(-2 * t * t) * net),
+    "x sqrt network weight": Setting(
+        weight=lambda t, net: np.exp(-2 * t * t) * np.sqrt(np.maximum(net, 0))),
+    "angle scale 0.05": Setting(angle_scale=0.05),
+    "angle scale 0.2": Setting(angle_scale=0.2),
+    "k 192": Setting(k=192),
+    "k 256": Setting(k=256),
+    "smoothed twice": Setting(passes=2),
+    "k 64 three times": Setting(k=64, passes=3),
+    "with turned copy": Setting(turned=True),
 }
 
 
@@ -138,17 +147,19 @@ def main() -> None:
         distance = np.linalg.norm(patches[:, :reach], axis=2)
         relative = distance / distance[:, -1:]
         runs = [predict(session, patches, rotations, False)]
-        if any(s[1] for s in SETTINGS.values()):
+        if any(s.turned for s in SETTINGS.values()):
             runs.append(predict(session, patches, rotations, True))
         truth = item.normals[queries]
-        for name, (coverage, turned, weight, k, scale, times) in SETTINGS.items():
-            use = passes < coverage
-            chosen = runs[:2] if turned else runs[:1]
+        for name, setting in SETTINGS.items():
+            k, scale = setting.k, setting.angle_scale
+            use = passes < setting.coverage
+            chosen = runs[:2] if setting.turned else runs[:1]
             merged = merge(len(cloud),
                            np.concatenate([neighbours[use]] * len(chosen)),
                            np.concatenate([r[0][use] for r in chosen]),
-                           np.concatenate([weight(relative[use], r[1][use]) for r in chosen]))
-            for _ in range(times - 1):
+                           np.concatenate([setting.weight(relative[use], r[1][use])
+                                           for r in chosen]))
+            for _ in range(setting.passes - 1):
                 again = np.full_like(merged, np.nan)
                 again[support] = hsurf.smooth_normals(cloud, merged, k, support, scale)
                 merged = again
