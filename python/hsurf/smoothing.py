@@ -50,8 +50,6 @@ def smooth_normals(
         raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
     if queries is not None and queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
-    if int(k) == 1:
-        return unit if queries is None else unit[queries]
     return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
                                         angle_scale=float(angle_scale), threads=cloud.threads)
 
