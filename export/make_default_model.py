@@ -3,7 +3,8 @@
 1. Exports CHECKPOINT to python/hsurf/models/default.onnx (parity-checked, see hsurf export).
 2. Measures the exported model through the native engine on the held-out validation split
    (the same seeded shapes and variants training validates on, which training never sees),
-   side by side with PCA at k = 32, 64, 128 on the same query points.
+   side by side with PCA at k = 32, 64, 128 on the same points: fast mode and PCA on every
+   point of each cloud, and everything on the split's query points.
 3. Writes python/hsurf/models/MODEL_CARD.md and MODEL_CARD.json from the checkpoint's
    recorded training summary and those measurements.
 
@@ -48,72 +49,91 @@ def fast_row(coverage: int, smoothing: int) -> str:
 def measure(model_path: Path, data_config: DataConfig, threads: int,
             fast_settings: tuple[tuple[int, int], ...] = ((DEFAULT_COVERAGE, DEFAULT_SMOOTHING),),
             ) -> dict:
-    """RMSE (degrees) per variant for the model and PCA at each k, on the same query points.
+    """RMSE (degrees) per variant for the model and PCA at each k, on the same points.
 
-    Per-point mode is run on the query points. For each (coverage, smoothing) in
+    Two tables. ``rmse``: on the split's query points (`val_queries` per cloud), per-point mode,
+    fast mode and PCA. ``rmse_every_point``: fast mode and PCA scored on every point of each
+    cloud; with 1,000 times the points, its sampling noise is far smaller (on 100 queries a
+    cloud's RMSE can hinge on 2 or 3 points near an edge). For each (coverage, smoothing) in
     `fast_settings` (with a model that has a point head), fast mode is run on every point of
-    each validation cloud, as a user would run it on a scene, and scored on the same points.
+    each cloud, as a user would run it on a scene; per-point mode only on the queries.
     """
     engine = hsurf.Engine(model_path, threads=threads)
     settings = tuple(fast_settings) if engine.has_fast_mode else ()
-    errors: dict[str, dict[str, list[np.ndarray]]] = {}
+    at_queries: dict[str, dict[str, list[float]]] = {}
+    every_point: dict[str, dict[str, list[float]]] = {}
     seconds = {"hsurf": 0.0, **{fast_row(*c): 0.0 for c in settings}}
     counts = dict.fromkeys(seconds, 0)
+    sizes: list[int] = []
     start = time.perf_counter()
     for item in validation_clouds(data_config):
         cloud = hsurf.Cloud(item.points, threads=threads)
-        truth = item.normals[item.queries]
         engine.mode = "per-point"
         t0 = time.perf_counter()
-        rows = {"hsurf": engine.estimate(cloud, indices=item.queries)}
+        queried = {"hsurf": engine.estimate(cloud, indices=item.queries)}
         seconds["hsurf"] += time.perf_counter() - t0
         counts["hsurf"] += len(item.queries)
+        whole: dict[str, np.ndarray] = {}
         engine.mode = "fast"
         for coverage, smoothing in settings:
             engine.fast_coverage, engine.fast_smoothing = coverage, smoothing
             row = fast_row(coverage, smoothing)
             t0 = time.perf_counter()
-            rows[row] = engine.estimate(cloud)[item.queries]
+            whole[row] = engine.estimate(cloud)
             seconds[row] += time.perf_counter() - t0
             counts[row] += len(cloud)
+        sizes.append(len(cloud))
         for k in PCA_K:
-            rows[f"PCA k={k}"] = hsurf.pca_normals(cloud, k=k, indices=item.queries)
-        for method, normals in rows.items():
-            errors.setdefault(method, {}).setdefault(item.variant, []).append(
-                angle_errors(normals, truth))
-    table = {
-        method: {variant: float(np.mean([rmse(e) for e in per_shape]))
-                 for variant, per_shape in variants.items()}
-        for method, variants in errors.items()
-    }
+            whole[f"PCA k={k}"] = hsurf.pca_normals(cloud, k=k)
+        queried.update({method: normals[item.queries] for method, normals in whole.items()})
+        for table, rows, truth in ((at_queries, queried, item.normals[item.queries]),
+                                   (every_point, whole, item.normals)):
+            for method, normals in rows.items():
+                table.setdefault(method, {}).setdefault(item.variant, []).append(
+                    rmse(angle_errors(normals, truth)))
+    speed = {m: counts[m] / seconds[m] for m in seconds if seconds[m] > 0}
+    return {"rmse": _mean_per_variant(at_queries),
+            "rmse_every_point": _mean_per_variant(every_point),
+            "seconds": time.perf_counter() - start, "threads": threads,
+            "points_per_second": speed, "fast_settings": [list(c) for c in settings],
+            "queries_per_shape_and_variant": data_config.val_queries,
+            "points_per_cloud": [min(sizes), max(sizes)]}
+
+
+def _mean_per_variant(per_cloud: dict[str, dict[str, list[float]]]) -> dict:
+    """{method: {variant: mean of the clouds' RMSEs, ..., "average": mean over variants}}."""
+    table = {method: {variant: float(np.mean(values)) for variant, values in variants.items()}
+             for method, variants in per_cloud.items()}
     for row in table.values():
         row["average"] = float(np.mean([row[v] for v in VARIANTS]))
-    speed = {m: counts[m] / seconds[m] for m in seconds if seconds[m] > 0}
-    return {"rmse": table, "seconds": time.perf_counter() - start, "threads": threads,
-            "points_per_second": speed, "fast_settings": [list(c) for c in settings],
-            "queries_per_shape_and_variant": data_config.val_queries}
+    return table
 
 
 def print_table(results: dict) -> None:
     cols = [*VARIANTS, "average"]
-    print(f"{'method':<16}" + "".join(f"{c:>12}" for c in cols))
-    for method, row in results["rmse"].items():
-        print(f"{method:<16}" + "".join(f"{row[c]:12.2f}" for c in cols))
+    for key, title in (("rmse", "query points"), ("rmse_every_point", "every point")):
+        print(f"{title}:\n{'method':<16}" + "".join(f"{c:>12}" for c in cols))
+        for method, row in results[key].items():
+            print(f"{method:<16}" + "".join(f"{row[c]:12.2f}" for c in cols))
     for method, rate in results["points_per_second"].items():
         print(f"{method}: {rate:.0f} points/s with {results['threads']} thread(s)")
 
 
-def card_text(meta: dict, state: dict, results: dict) -> str:
+def _markdown_table(table: dict) -> str:
     cols = [*VARIANTS, "average"]
-    header = "| method | " + " | ".join(cols) + " |"
-    lines = [header, "|" + "---|" * (len(cols) + 1)]
-    for method, row in results["rmse"].items():
+    lines = ["| method | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+    for method, row in table.items():
         lines.append(f"| {method} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + " |")
-    best_pca = {c: min(results["rmse"][f"PCA k={k}"][c] for k in PCA_K) for c in cols}
-    model = results["rmse"]["hsurf"]
-    pca128 = results["rmse"]["PCA k=128"]["average"]
+    return "\n".join(lines)
+
+
+def _verdicts(table: dict) -> str:
+    """Per hsurf row: columns where it beats the best PCA, and its ratio to PCA k=128."""
+    cols = [*VARIANTS, "average"]
+    best_pca = {c: min(table[f"PCA k={k}"][c] for k in PCA_K) for c in cols}
+    pca128 = table["PCA k=128"]["average"]
     verdicts = []
-    for method, row in results["rmse"].items():
+    for method, row in table.items():
         if not method.startswith("hsurf"):
             continue
         wins = [c for c in cols if row[c] < best_pca[c]]
@@ -122,6 +142,12 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
             f"- `{method}`: better than the best PCA in {len(wins)} of {len(cols)} columns"
             + (f" (not in: {', '.join(losses)})" if losses else "")
             + f"; average / PCA(k=128) average = {row['average'] / pca128:.2f}.")
+    return "\n".join(verdicts)
+
+
+def card_text(meta: dict, state: dict, results: dict) -> str:
+    model = results["rmse"]["hsurf"]
+    fewest, most = results["points_per_cloud"]
     hours = (state.get("wall_seconds") or 0) / 3600
     history = state.get("history") or []
     last = history[-1] if history else {}
@@ -203,17 +229,29 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
 - Last validation recorded by the run (patch-frame RMSE, degrees): {last_val}
 {stage_val}
 ## Accuracy on the validation split (unoriented RMSE, degrees)
-{results['queries_per_shape_and_variant']} query points per shape and variant, through the native
-engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults `fast_coverage` =
-{DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}; ` cN`: `fast_coverage` = N; ` sK`:
-`fast_smoothing` = K, s0 without smoothing), PCA on the same points:
+Through the native engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults
+`fast_coverage` = {DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}; ` cN`:
+`fast_coverage` = N; ` sK`: `fast_smoothing` = K, s0 without smoothing), PCA on the same
+points. Each figure is the mean over the split's shapes of each cloud's RMSE.
 
-{chr(10).join(lines)}
+### Every point of each cloud ({fewest:,} to {most:,} per cloud)
+Fast mode and PCA, scored on every point. This is the table to read: on 100 query points a
+cloud's RMSE can hinge on two or three points near an edge, here on thousands.
+
+{_markdown_table(results['rmse_every_point'])}
+
+{_verdicts(results['rmse_every_point'])}
+
+### The split's {results['queries_per_shape_and_variant']} query points per cloud
+Per-point mode (too slow to run on every point: {results['points_per_second']['hsurf']:.0f}
+points/s) with fast mode and PCA at the same points:
+
+{_markdown_table(results['rmse'])}
+
+{_verdicts(results['rmse'])}
 
 Speed in this measurement ({results['threads']} thread(s)): {rates}.
 {fast_note}
-{chr(10).join(verdicts)}
-
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
 at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours, the

@@ -74,6 +74,12 @@ def test_shipped_model_is_trained_and_matches_its_card(engine, card):
     assert {"hsurf", "PCA k=32", "PCA k=64", "PCA k=128"} <= set(table)
     for row in table.values():
         assert {"clean", "noise_1.2%", "striped", "average"} <= set(row)
+    if engine.has_fast_mode:  # fast mode and PCA scored on every point of each cloud as well
+        every_point = card["validation"]["rmse_every_point"]
+        assert {"hsurf fast", "PCA k=32", "PCA k=64", "PCA k=128"} <= set(every_point)
+        for row in every_point.values():
+            assert {"clean", "noise_1.2%", "striped", "average"} <= set(row)
+        assert f"{every_point['hsurf fast']['average']:.2f}" in text
 
 
 def test_clean_sphere(engine):
