@@ -5,8 +5,10 @@ How the default ``fast_smoothing`` was chosen. For each cloud of
 coverage, no smoothing) merges normals once over the query points' 256 nearest points; the
 same merged normals are then smoothed at the queries with each k, so the rows differ only in k.
 Prints each variant's RMSE (degrees, mean over shapes) and the average per k.
+``--every-point`` merges and scores every point of each cloud instead (far less sampling noise
+than 100 queries, about 40 s per cloud on 2 threads).
 
-    python bench/smoothing_tuning.py [--k 0 32 64 96 128] [--shapes 4] [--model M]
+    python bench/smoothing_tuning.py [--k 0 32 64 96 128] [--shapes 4] [--model M] [--every-point]
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ def main() -> None:
     parser.add_argument("--shapes", type=int, default=4)
     parser.add_argument("--model", help="ONNX model (default: the shipped one)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--every-point", action="store_true",
+                        help="merge and score every point of each cloud, not only the queries")
     args = parser.parse_args()
     support_k = 2 * max(max(args.k), 128)
     items = tuning_clouds(DataConfig(data_dir=str(SHARED_DATA)), shapes=args.shapes)
@@ -38,18 +42,23 @@ def main() -> None:
     start = time.perf_counter()
     for item in items:
         cloud = hsurf.Cloud(item.points, threads=args.threads)
-        queries = np.asarray(item.queries, dtype=np.int64)
-        neighbours, _ = cloud.knn(queries, min(support_k, len(item.points)))
-        support = np.unique(neighbours.reshape(-1))
-        merged = np.full((len(item.points), 3), np.nan, dtype=np.float32)
-        merged[support] = engine.estimate(cloud, indices=support)
+        if args.every_point:
+            queries = np.arange(len(item.points), dtype=np.int64)
+            merged = engine.estimate(cloud)
+        else:
+            queries = np.asarray(item.queries, dtype=np.int64)
+            neighbours, _ = cloud.knn(queries, min(support_k, len(item.points)))
+            support = np.unique(neighbours.reshape(-1))
+            merged = np.full((len(item.points), 3), np.nan, dtype=np.float32)
+            merged[support] = engine.estimate(cloud, indices=support)
         truth = item.normals[queries]
         for k in args.k:
             normals = merged[queries] if k <= 1 else hsurf.smooth_normals(
                 cloud, merged, k=k, indices=queries)
             errors[k].setdefault(item.variant, []).append(rmse(angle_errors(normals, truth)))
+    scored = "every point" if args.every_point else f"{len(items[0].queries)} queries"
     print(f"tuning split: {args.shapes} synthetic shapes x {len(VARIANTS)} variants, "
-          f"{len(items[0].queries)} queries each; fast_coverage {engine.fast_coverage}; "
+          f"{scored} of each; fast_coverage {engine.fast_coverage}; "
           f"{time.perf_counter() - start:.0f} s")
     print(f"{'k':>5s}" + "".join(f"{name:>13s}" for name in VARIANTS) + f"{'average':>10s}")
     for k in args.k:
