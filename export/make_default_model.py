@@ -235,8 +235,9 @@ Through the native engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at t
 points. Each figure is the mean over the split's shapes of each cloud's RMSE.
 
 ### Every point of each cloud ({fewest:,} to {most:,} per cloud)
-Fast mode and PCA, scored on every point. This is the table to read: on 100 query points a
-cloud's RMSE can hinge on two or three points near an edge, here on thousands.
+Fast mode and PCA, scored on every point. This is the table to read: on
+{results['queries_per_shape_and_variant']} query points a cloud's RMSE can hinge on two or three
+points near an edge, here on thousands.
 
 {_markdown_table(results['rmse_every_point'])}
 
