@@ -3,9 +3,11 @@
 On a KITTI scan (../shared/data/lidar, else a generated height field) and the shipped model,
 every repeat runs each setting once, interleaved, and the best repeat counts (the machine may
 be shared). Prints seconds and points/s per setting and each one's time as a ratio to
-``fast_smoothing=0`` (fast mode without smoothing), so the ratio is the smoothing's cost.
+``fast_smoothing=0`` (fast mode without smoothing), so the ratio is the smoothing's cost; each
+k runs with each ``--fit`` (default: the linear fit and the weighted mean).
 
-    python bench/smoothing.py [--smoothing 0 64 128] [--repeats 3] [--threads 2]
+    python bench/smoothing.py [--smoothing 0 64 128] [--fit linear constant] [--repeats 3]
+        [--threads 2]
 """
 
 from __future__ import annotations
@@ -35,16 +37,20 @@ def scan(limit: int) -> tuple[np.ndarray, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--smoothing", type=int, nargs="+", default=[0, 64, 128])
+    parser.add_argument("--fit", nargs="+", choices=["linear", "constant"],
+                        default=["linear", "constant"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--points", type=int, default=130_000)
     args = parser.parse_args()
-    settings = sorted(set(args.smoothing) | {0})
+    settings = [(0, "-")] + [(k, fit) for k in sorted(set(args.smoothing) - {0})
+                             for fit in args.fit]
     points, source = scan(args.points)
     cloud = hsurf.Cloud(points, threads=args.threads)
     cloud.knn([0], 1)  # the KD-tree is built once, outside the timings
-    engines = {k: hsurf.Engine(threads=args.threads, mode="fast", fast_smoothing=k)
-               for k in settings}
+    engines = {(k, fit): hsurf.Engine(threads=args.threads, mode="fast", fast_smoothing=k,
+                                      fast_smoothing_fit="linear" if k == 0 else fit)
+               for k, fit in settings}
     best = dict.fromkeys(settings, float("inf"))
     for _ in range(args.repeats):
         for k, engine in engines.items():
@@ -52,9 +58,11 @@ def main() -> None:
             engine.estimate(cloud)
             best[k] = min(best[k], time.perf_counter() - start)
     print(f"{len(points):,} points ({source}), {args.threads} threads, best of {args.repeats}")
-    for k in settings:
-        print(f"fast_smoothing={k:<4d} {best[k]:8.2f} s {len(points) / best[k]:9.0f} points/s"
-              f"   time / no smoothing = {best[k] / best[0]:.3f}")
+    for k, fit in settings:
+        seconds = best[k, fit]
+        print(f"fast_smoothing={k:<4d} fit {fit:<8s} {seconds:8.2f} s "
+              f"{len(points) / seconds:9.0f} points/s"
+              f"   time / no smoothing = {seconds / best[0, '-']:.3f}")
 
 
 if __name__ == "__main__":

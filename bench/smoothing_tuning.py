@@ -4,11 +4,13 @@ How the default ``fast_smoothing`` was chosen. For each cloud of
 :func:`hsurf.training.dataset.tuning_clouds`, fast mode (the shipped model, the default
 coverage, no smoothing) merges normals once over the query points' 256 nearest points; the
 same merged normals are then smoothed at the queries with each k, so the rows differ only in k.
-Prints each variant's RMSE (degrees, mean over shapes) and the average per k.
+Prints each variant's RMSE (degrees, mean over shapes) and the average per k and fit
+(``--fit linear constant``: the smoothing's linear fit, the default, and its weighted mean).
 ``--every-point`` merges and scores every point of each cloud instead (far less sampling noise
 than 100 queries, about 40 s per cloud on 2 threads).
 
-    python bench/smoothing_tuning.py [--k 0 32 64 96 128] [--shapes 4] [--model M] [--every-point]
+    python bench/smoothing_tuning.py [--k 0 32 64 96 128] [--fit linear constant] [--shapes 4]
+        [--model M] [--every-point]
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--k", type=int, nargs="+", default=[0, 32, 64, 96, 128])
+    parser.add_argument("--fit", nargs="+", choices=["linear", "constant"], default=["linear"])
     parser.add_argument("--shapes", type=int, default=4)
     parser.add_argument("--model", help="ONNX model (default: the shipped one)")
     parser.add_argument("--threads", type=int, default=1)
@@ -38,7 +41,9 @@ def main() -> None:
     support_k = 2 * max(max(args.k), 128)
     items = tuning_clouds(DataConfig(data_dir=str(SHARED_DATA)), shapes=args.shapes)
     engine = hsurf.Engine(args.model, threads=args.threads, mode="fast", fast_smoothing=0)
-    errors: dict[int, dict[str, list[float]]] = {k: {} for k in args.k}
+    rows = [(0, "-")] if 0 in args.k or 1 in args.k else []
+    rows += [(k, fit) for k in args.k if k > 1 for fit in args.fit]
+    errors: dict[tuple[int, str], dict[str, list[float]]] = {row: {} for row in rows}
     start = time.perf_counter()
     for item in items:
         cloud = hsurf.Cloud(item.points, threads=args.threads)
@@ -52,18 +57,19 @@ def main() -> None:
             merged = np.full((len(item.points), 3), np.nan, dtype=np.float32)
             merged[support] = engine.estimate(cloud, indices=support)
         truth = item.normals[queries]
-        for k in args.k:
+        for k, fit in rows:
             normals = merged[queries] if k <= 1 else hsurf.smooth_normals(
-                cloud, merged, k=k, indices=queries)
-            errors[k].setdefault(item.variant, []).append(rmse(angle_errors(normals, truth)))
+                cloud, merged, k=k, indices=queries, fit=fit)
+            errors[k, fit].setdefault(item.variant, []).append(rmse(angle_errors(normals, truth)))
     scored = "every point" if args.every_point else f"{len(items[0].queries)} queries"
     print(f"tuning split: {args.shapes} synthetic shapes x {len(VARIANTS)} variants, "
           f"{scored} of each; fast_coverage {engine.fast_coverage}; "
           f"{time.perf_counter() - start:.0f} s")
-    print(f"{'k':>5s}" + "".join(f"{name:>13s}" for name in VARIANTS) + f"{'average':>10s}")
-    for k in args.k:
-        cols = [float(np.mean(errors[k][name])) for name in VARIANTS]
-        print(f"{k:5d}" + "".join(f"{c:13.2f}" for c in cols) + f"{np.mean(cols):10.3f}")
+    print(f"{'k':>5s}{'fit':>9s}" + "".join(f"{name:>13s}" for name in VARIANTS)
+          + f"{'average':>10s}")
+    for k, fit in rows:
+        cols = [float(np.mean(errors[k, fit][name])) for name in VARIANTS]
+        print(f"{k:5d}{fit:>9s}" + "".join(f"{c:13.2f}" for c in cols) + f"{np.mean(cols):10.3f}")
 
 
 if __name__ == "__main__":

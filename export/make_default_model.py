@@ -96,6 +96,7 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
             "rmse_every_point": _mean_per_variant(every_point),
             "seconds": time.perf_counter() - start, "threads": threads,
             "points_per_second": speed, "fast_settings": [list(c) for c in settings],
+            "smoothing_fit": engine.fast_smoothing_fit,
             "queries_per_shape_and_variant": data_config.val_queries,
             "points_per_cloud": [min(sizes), max(sizes)]}
 
@@ -230,7 +231,8 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
 {stage_val}
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 Through the native engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults
-`fast_coverage` = {DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}; ` cN`:
+`fast_coverage` = {DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}, fit
+{results.get('smoothing_fit', 'constant')}; ` cN`:
 `fast_coverage` = N; ` sK`: `fast_smoothing` = K, s0 without smoothing), PCA on the same
 points. Each figure is the mean over the split's shapes of each cloud's RMSE.
 
@@ -255,8 +257,8 @@ Speed in this measurement ({results['threads']} thread(s)): {rates}.
 {fast_note}
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
-at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours, the
-`hsurf fast` row.
+at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours (fit
+{results.get('smoothing_fit', 'constant')}), the `hsurf fast` row.
 """
 
 

@@ -115,6 +115,12 @@ void check_count(int64_t value, const char* name, int64_t minimum, int64_t n) {
                      std::to_string(n) + ")");
 }
 
+SmoothingFit smoothing_fit(const std::string& name) {
+  if (name == "linear") return SmoothingFit::Linear;
+  if (name == "constant") return SmoothingFit::Constant;
+  throw InputError("smoothing fit must be 'linear' or 'constant', not '" + name + "'");
+}
+
 IndexedCloud& checked_cloud(const std::shared_ptr<IndexedCloud>& cloud) {
   if (!cloud) throw InputError("cloud must be an hsurf._engine.Cloud, not None");
   return *cloud;
@@ -280,11 +286,13 @@ PYBIND11_MODULE(_engine, m) {
       .def(
           "smooth_normals",
           [](IndexedCloud& c, const py::array_t<float, py::array::c_style>& normals,
-             const py::object& queries, int neighbors, float angle_scale, int threads) {
+             const py::object& queries, int neighbors, float angle_scale, int threads,
+             const std::string& fit) {
             const int64_t n = c.cloud().size();
             if (normals.ndim() != 2 || normals.shape(0) != n || normals.shape(1) != 3)
               throw InputError("normals must have shape (" + std::to_string(n) + ", 3)");
             checked_threads(threads);
+            const SmoothingOptions options{neighbors, angle_scale, smoothing_fit(fit)};
             const std::optional<Queries> q = optional_queries(queries, n);
             const int64_t count = q ? q->size() : n;
             py::array_t<float> out({count, int64_t{3}});
@@ -293,13 +301,12 @@ PYBIND11_MODULE(_engine, m) {
             float* dst = out.mutable_data();
             {
               py::gil_scoped_release release;
-              smooth_normals(c.index(), src, pq, count, SmoothingOptions{neighbors, angle_scale},
-                             dst, threads);
+              smooth_normals(c.index(), src, pq, count, options, dst, threads);
             }
             return out;
           },
           py::arg("normals"), py::arg("queries") = py::none(), py::arg("neighbors") = 64,
-          py::arg("angle_scale") = 0.1f, py::arg("threads") = 1);
+          py::arg("angle_scale") = 0.1f, py::arg("threads") = 1, py::arg("fit") = "linear");
 
   py::class_<Model, std::shared_ptr<Model>>(m, "Model")
       .def_static(
@@ -365,7 +372,8 @@ PYBIND11_MODULE(_engine, m) {
           "estimate_fast",
           [](const Engine& engine, std::shared_ptr<IndexedCloud> cloud,
              const py::object& queries, std::optional<Progress> progress, int coverage,
-             double reach_fraction, int smoothing, float smoothing_angle_scale) {
+             double reach_fraction, int smoothing, float smoothing_angle_scale,
+             const std::string& smoothing_fit_name) {
             IndexedCloud& c = checked_cloud(cloud);
             const int m = engine.model().point_normals();
             if (m > 0 && (coverage < 1 || coverage > m))
@@ -376,6 +384,7 @@ PYBIND11_MODULE(_engine, m) {
             fast.reach_fraction = reach_fraction;
             fast.smoothing = smoothing;
             fast.smoothing_angle_scale = smoothing_angle_scale;
+            fast.smoothing_fit = smoothing_fit(smoothing_fit_name);
             return estimate_normals(
                 c, queries, progress,
                 [&](const KnnIndex& index, const int64_t* pq, int64_t count, float* dst,
@@ -385,5 +394,5 @@ PYBIND11_MODULE(_engine, m) {
           },
           py::arg("cloud"), py::arg("queries") = py::none(), py::arg("progress") = py::none(),
           py::arg("coverage") = 1, py::arg("reach_fraction") = 1.0, py::arg("smoothing") = 0,
-          py::arg("smoothing_angle_scale") = 0.1f);
+          py::arg("smoothing_angle_scale") = 0.1f, py::arg("smoothing_fit") = "linear");
 }

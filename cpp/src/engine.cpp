@@ -126,8 +126,8 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
   }
   control.check();
   smooth_normals(index, merged.data(), queries, count,
-                 SmoothingOptions{k, fast.smoothing_angle_scale}, normals, options_.threads,
-                 &control);
+                 SmoothingOptions{k, fast.smoothing_angle_scale, fast.smoothing_fit}, normals,
+                 options_.threads, &control);
 }
 
 void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t count,

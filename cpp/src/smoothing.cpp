@@ -1,6 +1,7 @@
 #include "hsurf/smoothing.hpp"
 
 #include <Eigen/Core>
+#include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -10,6 +11,67 @@
 #include "hsurf/parallel.hpp"
 
 namespace hsurf {
+namespace {
+
+// Ridge weight lambda of the linear fit's slopes (smoothing.hpp), relative to the weight sum.
+constexpr double kSlopeRidge = 1e-3;
+
+// Weight of neighbour j (signed: the sign aligns n_j with n_q), as in smoothing.hpp.
+inline float neighbour_weight(float cosine, float d2, float r2, float inv_scale) {
+  const float t = r2 > 0.0f ? d2 / r2 : 0.0f;  // (d / r)^2
+  const float a = (1.0f - std::abs(cosine)) * inv_scale;
+  const float w = std::exp(-2.0f * t - a * a);
+  return cosine < 0.0f ? -w : w;
+}
+
+// sum_j w_j n_j over the known neighbours (not normalised).
+Eigen::Vector3f weighted_mean(const float* normals, const Eigen::Vector3f& own,
+                              const uint32_t* nbr, const float* d2, int k, float inv_scale) {
+  const float r2 = d2[k - 1];
+  Eigen::Vector3f sum = Eigen::Vector3f::Zero();
+  for (int j = 0; j < k; ++j) {
+    const Eigen::Map<const Eigen::Vector3f> other(normals + int64_t{nbr[j]} * 3);
+    if (!other.allFinite()) continue;
+    sum += neighbour_weight(own.dot(other), d2[j], r2, inv_scale) * other;
+  }
+  return sum;
+}
+
+// Intercept a of the weighted linear fit n(u, v) ~ a + b u + c v (not normalised); falls back
+// to the weighted mean where the system cannot be solved.
+Eigen::Vector3f linear_fit(const float* points, const float* normals, int64_t q,
+                           const uint32_t* nbr, const float* d2, int k, float inv_scale) {
+  const Eigen::Map<const Eigen::Vector3f> own(normals + q * 3);
+  const Eigen::Map<const Eigen::Vector3f> origin(points + q * 3);
+  // Tangent basis of the point's own normal.
+  const Eigen::Vector3f helper =
+      std::abs(own[0]) < 0.9f ? Eigen::Vector3f::UnitX() : Eigen::Vector3f::UnitY();
+  const Eigen::Vector3f t1 = own.cross(helper).normalized();
+  const Eigen::Vector3f t2 = own.cross(t1);
+  const float r2 = d2[k - 1];
+  const float inv_r = r2 > 0.0f ? 1.0f / std::sqrt(r2) : 0.0f;
+  Eigen::Matrix3d normal = Eigen::Matrix3d::Zero();  // sum |w| x x^T, x = (1, u, v)
+  Eigen::Matrix3d rhs = Eigen::Matrix3d::Zero();     // sum |w| x y^T, y = sign(c) n_j
+  for (int j = 0; j < k; ++j) {
+    const Eigen::Map<const Eigen::Vector3f> other(normals + int64_t{nbr[j]} * 3);
+    if (!other.allFinite()) continue;
+    const float w = neighbour_weight(own.dot(other), d2[j], r2, inv_scale);
+    const Eigen::Vector3f offset =
+        (Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3) - origin) * inv_r;
+    const Eigen::Vector3d x(1.0, offset.dot(t1), offset.dot(t2));
+    const double a = std::abs(w);
+    normal.noalias() += a * x * x.transpose();
+    rhs.noalias() += x * (double(w) * other.cast<double>()).transpose();
+  }
+  const double total = normal(0, 0);
+  normal(1, 1) += kSlopeRidge * total;
+  normal(2, 2) += kSlopeRidge * total;
+  const Eigen::Vector3d intercept = normal.ldlt().solve(rhs).row(0).transpose();
+  if (!(total > 0.0) || !intercept.allFinite()) return rhs.row(0).transpose().cast<float>();
+  return intercept.cast<float>();
+}
+
+}  // namespace
 
 void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* targets,
                     int64_t count, const SmoothingOptions& options, float* out, int threads,
@@ -22,6 +84,7 @@ void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* 
   const int k = static_cast<int>(std::min<int64_t>(options.neighbors, n));
   const float nan = std::numeric_limits<float>::quiet_NaN();
   const float inv_scale = 1.0f / options.angle_scale;
+  const float* points = index.cloud().local();
   constexpr int64_t kChunk = 4096;
   const int64_t chunks = (total + kChunk - 1) / kChunk;
   parallel_for(chunks, threads, [&](int64_t first, int64_t last) {
@@ -43,21 +106,14 @@ void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* 
           continue;
         }
         index.query_one(q, k, nbr.data(), d2.data());
-        const float r2 = d2[static_cast<size_t>(k - 1)];
-        Eigen::Vector3f sum = Eigen::Vector3f::Zero();
-        for (int j = 0; j < k; ++j) {
-          const Eigen::Map<const Eigen::Vector3f> other(normals + int64_t{nbr[j]} * 3);
-          if (!other.allFinite()) continue;
-          const float cosine = own.dot(other);
-          const float t = r2 > 0.0f ? d2[j] / r2 : 0.0f;  // (d / r)^2
-          const float a = (1.0f - std::abs(cosine)) * inv_scale;
-          const float w = std::exp(-2.0f * t - a * a);
-          sum += (cosine < 0.0f ? -w : w) * other;
-        }
+        const Eigen::Vector3f sum = options.fit == SmoothingFit::Linear
+                                        ? linear_fit(points, normals, q, nbr.data(), d2.data(),
+                                                     k, inv_scale)
+                                        : weighted_mean(normals, own, nbr.data(), d2.data(), k,
+                                                        inv_scale);
         const float len = sum.norm();
         if (len > 1e-20f && std::isfinite(len)) {
-          sum /= len;
-          dst[0] = sum[0], dst[1] = sum[1], dst[2] = sum[2];
+          dst[0] = sum[0] / len, dst[1] = sum[1] / len, dst[2] = sum[2] / len;
         } else {
           dst[0] = own[0], dst[1] = own[1], dst[2] = own[2];
         }

@@ -49,14 +49,52 @@ TEST_CASE("smoothing lowers the noise on both faces of an edge") {
   const hsurf::Cloud cloud = hsurf_test::make_cloud(f.xyz);
   hsurf::KnnIndex index(cloud, 2);
   std::vector<float> out(f.noisy.size());
-  hsurf::smooth_normals(index, f.noisy.data(), nullptr, cloud.size(), {64, 0.1f}, out.data(), 2);
-  double before = 0.0, after = 0.0;
-  for (int64_t i = 0; i < cloud.size(); ++i) {
-    before += angle_deg(&f.noisy[i * 3], &f.exact[i * 3]);
-    after += angle_deg(&out[i * 3], &f.exact[i * 3]);
-    CHECK(std::abs(std::hypot(out[i * 3], out[i * 3 + 1], out[i * 3 + 2]) - 1.0) < 1e-5);
+  for (const auto fit : {hsurf::SmoothingFit::Linear, hsurf::SmoothingFit::Constant}) {
+    hsurf::smooth_normals(index, f.noisy.data(), nullptr, cloud.size(), {64, 0.1f, fit},
+                          out.data(), 2);
+    double before = 0.0, after = 0.0;
+    for (int64_t i = 0; i < cloud.size(); ++i) {
+      before += angle_deg(&f.noisy[i * 3], &f.exact[i * 3]);
+      after += angle_deg(&out[i * 3], &f.exact[i * 3]);
+      CHECK(std::abs(std::hypot(out[i * 3], out[i * 3 + 1], out[i * 3 + 2]) - 1.0) < 1e-5);
+    }
+    CHECK(after < 0.5 * before);
   }
-  CHECK(after < 0.5 * before);
+}
+
+TEST_CASE("the linear fit has no lean where all neighbours lie on one side") {
+  // Half a unit sphere (x < 0) with its exact normals: at the cut x = 0 the weighted mean of
+  // the neighbours' normals leans away from the cut, the linear fit does not.
+  std::mt19937 gen(5);
+  std::normal_distribution<double> g(0.0, 1.0);
+  std::vector<double> xyz;
+  std::vector<float> normals;
+  while (xyz.size() < 3 * 20000) {
+    double v[3] = {g(gen), g(gen), g(gen)};
+    const double len = std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    if (v[0] >= 0.0) continue;
+    for (double& c : v) c /= len;
+    xyz.insert(xyz.end(), {v[0], v[1], v[2]});
+    normals.insert(normals.end(), {float(v[0]), float(v[1]), float(v[2])});
+  }
+  const hsurf::Cloud cloud = hsurf_test::make_cloud(xyz);
+  hsurf::KnnIndex index(cloud, 2);
+  std::vector<float> linear(normals.size()), constant(normals.size());
+  hsurf::smooth_normals(index, normals.data(), nullptr, cloud.size(), {128, 0.1f},
+                        linear.data(), 2);  // the default fit is linear
+  hsurf::smooth_normals(index, normals.data(), nullptr, cloud.size(),
+                        {128, 0.1f, hsurf::SmoothingFit::Constant}, constant.data(), 2);
+  double lean_linear = 0.0, lean_constant = 0.0;
+  int border = 0;
+  for (int64_t i = 0; i < cloud.size(); ++i) {
+    if (xyz[i * 3] < -0.02) continue;
+    ++border;
+    lean_linear += angle_deg(&linear[i * 3], &normals[i * 3]);
+    lean_constant += angle_deg(&constant[i * 3], &normals[i * 3]);
+  }
+  REQUIRE(border > 100);
+  CHECK(lean_constant / border > 2.0);  // measured: 2.63 degrees, and 0.04 for the linear fit
+  CHECK(lean_linear < 0.05 * lean_constant);
 }
 
 TEST_CASE("smoothing skips unknown normals and leaves k = 1 unchanged") {

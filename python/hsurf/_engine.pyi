@@ -34,6 +34,7 @@ class Cloud:
         neighbors: int = 64,
         angle_scale: float = 0.1,
         threads: int = 1,
+        fit: str = "linear",
     ) -> npt.NDArray[np.float32]: ...
 
 class Model:
@@ -76,4 +77,5 @@ class Engine:
         reach_fraction: float = 1.0,
         smoothing: int = 0,
         smoothing_angle_scale: float = 0.1,
+        smoothing_fit: str = "linear",
     ) -> npt.NDArray[np.float32]: ...

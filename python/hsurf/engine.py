@@ -31,6 +31,10 @@ MAX_FAST_SMOOTHING = 1024
 #: Angle scale of fast mode's smoothing, in units of 1 - |cos| (cpp/include/hsurf/smoothing.hpp).
 SMOOTHING_ANGLE_SCALE = 0.1
 
+#: How the smoothing combines the neighbours' normals (cpp/include/hsurf/smoothing.hpp): a
+#: weighted linear fit of the normal field in the tangent plane, or a weighted mean.
+SMOOTHING_FITS = ("linear", "constant")
+
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
 
@@ -55,9 +59,13 @@ class Engine:
         fast_reach: in fast mode, the share (0, 1] of the M nearest points of a patch it
             predicts for.
         fast_smoothing: in fast mode, k for the bilateral smoothing of the merged normals:
-            each becomes a weighted mean of its k nearest points' normals, the weights falling
-            with distance and with the angle between the normals, so that edges stay sharp.
+            each is re-estimated from its k nearest points' normals, the weights falling with
+            distance and with the angle between the normals, so that edges stay sharp.
             0 (or 1) turns it off. With `indices`, their k nearest points are estimated too.
+        fast_smoothing_fit: "linear" (default): the smoothed normal is that of a weighted
+            linear fit of the neighbours' normals in the point's tangent plane, which stays
+            unbiased on a curved surface where the neighbours lie mostly on one side (density
+            changes, borders); "constant": their weighted mean.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
@@ -79,12 +87,14 @@ class Engine:
         fast_coverage: int | None = None,
         fast_reach: float = 1.0,
         fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
+        fast_smoothing_fit: str = "linear",
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
         self.fast_coverage = DEFAULT_FAST_COVERAGE if fast_coverage is None else fast_coverage
         self.fast_reach = fast_reach
         self.fast_smoothing = fast_smoothing
+        self.fast_smoothing_fit = fast_smoothing_fit
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
@@ -157,6 +167,18 @@ class Engine:
             raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
                              f"not {value!r}")
         self._fast_smoothing = int(value)
+
+    @property
+    def fast_smoothing_fit(self) -> str:
+        """Fast mode's smoothing fit, "linear" or "constant" (see :class:`Engine`); settable."""
+        return self._fast_smoothing_fit
+
+    @fast_smoothing_fit.setter
+    def fast_smoothing_fit(self, value: str) -> None:
+        if value not in SMOOTHING_FITS:
+            raise InputError(f"fast_smoothing_fit must be one of {', '.join(SMOOTHING_FITS)}, "
+                             f"not {value!r}")
+        self._fast_smoothing_fit = str(value)
 
     @property
     def patch_size(self) -> int:
@@ -262,7 +284,8 @@ class Engine:
                                              coverage=self.fast_coverage,
                                              reach_fraction=self.fast_reach,
                                              smoothing=self.fast_smoothing,
-                                             smoothing_angle_scale=SMOOTHING_ANGLE_SCALE)
+                                             smoothing_angle_scale=SMOOTHING_ANGLE_SCALE,
+                                             smoothing_fit=self.fast_smoothing_fit)
         return normals if inverse is None else normals[inverse]
 
     def run_patches(self, patches: np.ndarray) -> np.ndarray:

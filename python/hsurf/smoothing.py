@@ -6,7 +6,7 @@ import numpy as np
 
 from ._validation import as_indices, is_real
 from .cloud import Cloud, _check_count
-from .engine import DEFAULT_FAST_SMOOTHING, SMOOTHING_ANGLE_SCALE
+from .engine import DEFAULT_FAST_SMOOTHING, SMOOTHING_ANGLE_SCALE, SMOOTHING_FITS
 from .errors import InputError
 
 
@@ -17,12 +17,15 @@ def smooth_normals(
     indices: object = None,
     angle_scale: float = SMOOTHING_ANGLE_SCALE,
     threads: int | None = None,
+    fit: str = "linear",
 ) -> np.ndarray:
-    """Each normal replaced by a weighted mean of its k nearest points' normals.
+    """Each normal re-estimated from its k nearest points' normals, with weights.
 
     A neighbour's weight falls with its distance (relative to the k-th neighbour's) and with its
     angle to the point's own normal, so normals across a sharp edge hardly mix; signs are
-    ignored (see cpp/include/hsurf/smoothing.hpp for the formula).
+    ignored. With ``fit="linear"`` the result is the point's value of a weighted linear fit of
+    the normals over the tangent plane, with ``"constant"`` their weighted mean (formulas in
+    cpp/include/hsurf/smoothing.hpp).
 
     Args:
         points: (N, 3) coordinates or a :class:`Cloud`.
@@ -35,11 +38,12 @@ def smooth_normals(
             point's normal counts half as much as a parallel one.
         threads: threads of the k-NN and the smoothing (default: all CPUs; a :class:`Cloud`
             brings its own).
+        fit: "linear" or "constant".
     Returns:
         (N, 3) or (B, 3) float32 unit normals.
     Raises:
         InputError: bad points, normals (shape, dtype, infinite values) or indices, k outside
-            [1, N], or angle_scale not a positive number.
+            [1, N], angle_scale not a positive number, or an unknown fit.
     """
     cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
     n = len(cloud)
@@ -48,10 +52,13 @@ def smooth_normals(
     _check_count(k, "k", n)
     if not is_real(angle_scale) or not np.isfinite(angle_scale) or angle_scale <= 0:
         raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
+    if fit not in SMOOTHING_FITS:
+        raise InputError(f"fit must be one of {', '.join(SMOOTHING_FITS)}, got {fit!r}")
     if queries is not None and queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
-                                        angle_scale=float(angle_scale), threads=cloud.threads)
+                                        angle_scale=float(angle_scale), threads=cloud.threads,
+                                        fit=fit)
 
 
 def _unit_normals(normals: object, n: int) -> np.ndarray:

@@ -23,6 +23,7 @@
 
 #include "hsurf/knn.hpp"
 #include "hsurf/run_control.hpp"
+#include "hsurf/smoothing.hpp"
 
 namespace hsurf {
 
@@ -32,6 +33,7 @@ struct FastOptions {
   uint64_t order_seed = 0x5eed;  ///< seed of the visiting order
   int smoothing = 0;             ///< neighbours of the bilateral smoothing; 0 or 1: none
   float smoothing_angle_scale = 0.1f;  ///< SmoothingOptions::angle_scale
+  SmoothingFit smoothing_fit = SmoothingFit::Linear;  ///< SmoothingOptions::fit
 };
 
 /// Seeds (cloud indices) covering `targets` (all points when null) under the rule above.

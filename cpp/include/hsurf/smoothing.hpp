@@ -1,13 +1,22 @@
-// Bilateral smoothing of unoriented normals: each point's normal becomes a weighted mean of its
-// k nearest neighbours' normals, the weights falling with distance and with the angle to the
+// Bilateral smoothing of unoriented normals: each point's normal is re-estimated from its k
+// nearest neighbours' normals, with weights falling with distance and with the angle to the
 // point's own normal, so that neighbours across a sharp edge hardly count.
 //
 // Weights. For a point q with normal n_q, k nearest points j (q included) at distances d_j, and
 // r the distance to the k-th of them, neighbour j with normal n_j and c = n_q . n_j has weight
 //     w_j = exp(-2 (d_j / r)^2) * exp(-((1 - |c|) / angle_scale)^2) * sign(c)
-// (the sign aligns unoriented normals), and the result is the normalised sum of w_j n_j.
-// With angle_scale = 0.1, a neighbour at 24 degrees to n_q gets half the weight of a parallel
-// one, one at 45 degrees almost none.
+// (the sign aligns unoriented normals). With angle_scale = 0.1, a neighbour at 24 degrees to
+// n_q gets half the weight of a parallel one, one at 45 degrees almost none.
+//
+// Fit. `Constant`: the result is the normalised weighted mean sum_j w_j n_j. `Linear` (the
+// default): the normal field is fitted, by weighted least squares, as linear in the neighbours'
+// offsets (u_j, v_j) = ((p_j - p_q) . t_1, (p_j - p_q) . t_2) / r in the tangent plane of n_q,
+//     n(u, v) ~ a + b u + c v,   minimising sum_j |w_j| |sign(c_j) n_j - n(u_j, v_j)|^2
+//                                + lambda (|b|^2 + |c|^2) sum_j |w_j|,   lambda = 1e-3,
+// and the result is a / |a|, the fit at the point itself. Where the neighbourhood lies mostly on
+// one side of q (a density change, a hole, the border of a scan), the mean of a curved surface's
+// normals is pulled towards that side; the linear fit removes that first-order bias. lambda
+// keeps the 3 x 3 system solvable when the neighbours lie on a line (a LiDAR ring).
 #pragma once
 
 #include <cstdint>
@@ -17,9 +26,13 @@
 
 namespace hsurf {
 
+/// How the neighbours' normals are combined (see Fit above).
+enum class SmoothingFit { Constant, Linear };
+
 struct SmoothingOptions {
   int neighbors = 64;        ///< k, the query included; 0 or 1 leaves normals unchanged
   float angle_scale = 0.1f;  ///< scale of the angle weight, in units of 1 - |cos|
+  SmoothingFit fit = SmoothingFit::Linear;
 };
 
 /// Writes (count, 3) smoothed unit normals for `targets` (all points in order when null).
