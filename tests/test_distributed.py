@@ -396,3 +396,28 @@ def test_fast_smoothing_reaches_the_workers_and_the_run_records(data, tmp_path):
     assert unoriented_angle_deg(normals[0], normals[16]).max() > 0.1
     with pytest.raises(hsurf.InputError, match="fast_smoothing"):
         process_tiles(src, tmp_path / "bad", model=head, workers=1, fast_smoothing=-3)
+
+
+def test_outputs_made_before_the_smoothing_fit_was_recorded_are_recomputed(data, tmp_path):
+    """The run records name the smoothing fit; a record without it (written before the linear
+    fit became the default) does not match, so its output is made again."""
+    import json
+
+    from hsurf.testing import constant_normal_model
+
+    src = shared_data("las", "simple.las")
+    head = tmp_path / "head.onnx"
+    head.write_bytes(constant_normal_model(P, point_normals=16))
+    out = tmp_path / "out"
+    run = {"model": head, "workers": 1, "memory_budget_mb": BUDGET, "mode": "fast",
+           "fast_smoothing": 16}
+    first = process_tiles(src, out, **run)
+    assert first.ok and len(first.done) == 1
+    record_path = out / WORK_FOLDER / "done" / f"{src.name}.json"
+    record = json.loads(record_path.read_text())
+    assert record["fast_smoothing_fit"] == "linear"
+    assert [p.name for p in process_tiles(src, out, **run).skipped] == [src.name]
+    del record["fast_smoothing_fit"]
+    record_path.write_text(json.dumps(record))
+    again = process_tiles(src, out, **run)
+    assert again.ok and len(again.done) == 1 and not again.skipped

@@ -67,7 +67,7 @@ import numpy as np
 
 from . import scene
 from ._validation import as_viewpoint, check_mode
-from .engine import DEFAULT_FAST_SMOOTHING, Engine
+from .engine import DEFAULT_FAST_SMOOTHING, DEFAULT_FAST_SMOOTHING_FIT, Engine
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -435,6 +435,7 @@ def _fingerprint(context: dict[str, Any], f: dict[str, Any],
             "model": context["model"]["sha256"], "options": context["options"],
             "fast_coverage": context["engine"].get("fast_coverage", 2),
             "fast_smoothing": context["engine"].get("fast_smoothing", 0),
+            "fast_smoothing_fit": DEFAULT_FAST_SMOOTHING_FIT,  # the workers' Engine default
             "independent": context["independent"], "cells": cells}
 
 

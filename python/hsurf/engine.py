@@ -35,6 +35,9 @@ SMOOTHING_ANGLE_SCALE = 0.1
 #: weighted linear fit of the normal field in the tangent plane, or a weighted mean.
 SMOOTHING_FITS = ("linear", "constant")
 
+#: Fast mode's default smoothing fit (see :class:`Engine`).
+DEFAULT_FAST_SMOOTHING_FIT = "linear"
+
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
 
@@ -87,7 +90,7 @@ class Engine:
         fast_coverage: int | None = None,
         fast_reach: float = 1.0,
         fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
-        fast_smoothing_fit: str = "linear",
+        fast_smoothing_fit: str = DEFAULT_FAST_SMOOTHING_FIT,
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
