@@ -63,12 +63,13 @@ Eigen::Vector3f linear_fit(const float* points, const float* normals, int64_t q,
     normal.noalias() += a * x * x.transpose();
     rhs.noalias() += x * (double(w) * other.cast<double>()).transpose();
   }
+  const Eigen::Vector3f mean = rhs.row(0).transpose().cast<float>();  // sum_j w_j n_j
   const double total = normal(0, 0);
+  if (!(total > 0.0)) return mean;
   normal(1, 1) += kSlopeRidge * total;
   normal(2, 2) += kSlopeRidge * total;
   const Eigen::Vector3d intercept = normal.ldlt().solve(rhs).row(0).transpose();
-  if (!(total > 0.0) || !intercept.allFinite()) return rhs.row(0).transpose().cast<float>();
-  return intercept.cast<float>();
+  return intercept.allFinite() ? intercept.cast<float>() : mean;
 }
 
 }  // namespace

@@ -38,6 +38,13 @@ SMOOTHING_FITS = ("linear", "constant")
 #: Fast mode's default smoothing fit (see :class:`Engine`).
 DEFAULT_FAST_SMOOTHING_FIT = "linear"
 
+
+def check_smoothing_fit(value: object, name: str) -> str:
+    """`value` if it is one of :data:`SMOOTHING_FITS`, else InputError naming `name`."""
+    if not isinstance(value, str) or value not in SMOOTHING_FITS:
+        raise InputError(f"{name} must be one of {', '.join(SMOOTHING_FITS)}, not {value!r}")
+    return str(value)
+
 #: Largest batch_size accepted.
 _MAX_BATCH = 2**31 - 1
 
@@ -178,10 +185,7 @@ class Engine:
 
     @fast_smoothing_fit.setter
     def fast_smoothing_fit(self, value: str) -> None:
-        if value not in SMOOTHING_FITS:
-            raise InputError(f"fast_smoothing_fit must be one of {', '.join(SMOOTHING_FITS)}, "
-                             f"not {value!r}")
-        self._fast_smoothing_fit = str(value)
+        self._fast_smoothing_fit = check_smoothing_fit(value, "fast_smoothing_fit")
 
     @property
     def patch_size(self) -> int:

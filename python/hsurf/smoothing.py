@@ -6,7 +6,12 @@ import numpy as np
 
 from ._validation import as_indices, is_real
 from .cloud import Cloud, _check_count
-from .engine import DEFAULT_FAST_SMOOTHING, SMOOTHING_ANGLE_SCALE, SMOOTHING_FITS
+from .engine import (
+    DEFAULT_FAST_SMOOTHING,
+    DEFAULT_FAST_SMOOTHING_FIT,
+    SMOOTHING_ANGLE_SCALE,
+    check_smoothing_fit,
+)
 from .errors import InputError
 
 
@@ -17,7 +22,7 @@ def smooth_normals(
     indices: object = None,
     angle_scale: float = SMOOTHING_ANGLE_SCALE,
     threads: int | None = None,
-    fit: str = "linear",
+    fit: str = DEFAULT_FAST_SMOOTHING_FIT,
 ) -> np.ndarray:
     """Each normal re-estimated from its k nearest points' normals, with weights.
 
@@ -52,8 +57,7 @@ def smooth_normals(
     _check_count(k, "k", n)
     if not is_real(angle_scale) or not np.isfinite(angle_scale) or angle_scale <= 0:
         raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
-    if fit not in SMOOTHING_FITS:
-        raise InputError(f"fit must be one of {', '.join(SMOOTHING_FITS)}, got {fit!r}")
+    check_smoothing_fit(fit, "fit")
     if queries is not None and queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
