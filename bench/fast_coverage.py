@@ -7,10 +7,13 @@ ratio to coverage 1. With ``--validation`` (needs ../shared/data for its PCPNet 
 runs the engine on the query points of the training run's held-out split (the model card's
 split: each variant's queries, estimated with ``indices``, so fast mode covers their
 neighbourhoods only) and prints each variant's RMSE, the average and its ratio to PCA k=128 on
-the same points.
+the same points. With ``--tuning N`` it runs fast mode on the whole of each of the first N
+clouds of the tuning split (:func:`hsurf.training.dataset.tuning_clouds`, neither training nor
+validation data) and scores every point, as the model card's first table does, with each
+coverage's total time as a ratio to the first coverage listed.
 
     python bench/fast_coverage.py [--model M] [--coverage 1 2 3] [--demo-repeats 2]
-                                  [--threads 2] [--validation]
+                                  [--threads 2] [--validation] [--tuning N]
 """
 
 from __future__ import annotations
@@ -75,6 +78,34 @@ def validation(model: str | None, coverages: list[int], threads: int) -> None:
               f"{np.mean(cols):10.2f}   / PCA k=128 = {np.mean(cols) / base:.3f}")
 
 
+def tuning(model: str | None, coverages: list[int], clouds: int, threads: int) -> None:
+    from hsurf.training.dataset import VARIANTS, DataConfig, tuning_clouds
+
+    items = tuning_clouds(DataConfig(data_dir=str(SHARED_DATA)))[:clouds]
+    engines = {c: hsurf.Engine(model, threads=threads, mode="fast", fast_coverage=c)
+               for c in coverages}
+    errors: dict[int, dict[str, list[float]]] = {c: {} for c in coverages}
+    seconds = dict.fromkeys(coverages, 0.0)
+    for item in items:
+        cloud = hsurf.Cloud(item.points, threads=threads)
+        cloud.knn([0], 1)  # the KD-tree is built once, outside the timings
+        for c, engine in engines.items():
+            start = time.perf_counter()
+            normals = engine.estimate(cloud)
+            seconds[c] += time.perf_counter() - start
+            errors[c].setdefault(item.variant, []).append(
+                rmse(angle_errors(normals, item.normals)))
+    variants = [name for name in VARIANTS if name in errors[coverages[0]]]
+    print(f"tuning split: first {len(items)} clouds, every point, {threads} threads; RMSE "
+          "degrees per variant (mean over shapes)")
+    print(f"{'':16s}" + "".join(f"{name:>12s}" for name in variants) + f"{'average':>10s}")
+    for c in coverages:
+        cols = [float(np.mean(errors[c][name])) for name in variants]
+        print(f"{f'fast_coverage={c}':16s}" + "".join(f"{v:12.2f}" for v in cols) +
+              f"{np.mean(cols):10.3f}   time / coverage {coverages[0]} = "
+              f"{seconds[c] / seconds[coverages[0]]:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", help="ONNX model (default: the shipped one)")
@@ -83,6 +114,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--validation", action="store_true",
                         help="also score the held-out split (needs ../shared/data)")
+    parser.add_argument("--tuning", type=int, default=0, metavar="N",
+                        help="also score every point of the first N tuning clouds (6 per shape)")
     args = parser.parse_args()
     if args.demo_repeats:  # coverage 1 is the baseline of the time ratio
         demo_scan(args.model, sorted(set(args.coverage) | {1}), args.demo_repeats, args.threads)
@@ -90,6 +123,8 @@ def main() -> None:
         if not (SHARED_DATA / "pcpnet_format").is_dir():
             parser.error(f"--validation needs {SHARED_DATA / 'pcpnet_format'}")
         validation(args.model, sorted(set(args.coverage)), args.threads)
+    if args.tuning:
+        tuning(args.model, sorted(set(args.coverage)), args.tuning, args.threads)
 
 
 if __name__ == "__main__":
