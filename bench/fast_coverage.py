@@ -28,6 +28,7 @@ from hsurf.demo_scene import lidar_scan
 from hsurf.metrics import angle_errors, rmse
 
 from _data import SHARED_DATA
+from _table import print_variant_table
 
 
 def demo_scan(model: str | None, coverages: list[int], repeats: int, threads: int) -> None:
@@ -69,13 +70,11 @@ def validation(model: str | None, coverages: list[int], threads: int) -> None:
     shapes = len({item.shape for item in items})
     print(f"validation split: {shapes} shapes x {len(VARIANTS)} variants, queries per shape "
           "as in the model card; RMSE degrees per variant (mean over shapes)")
-    print(f"{'':16s}" + "".join(f"{name:>12s}" for name in VARIANTS) + f"{'average':>10s}")
     base = np.mean([np.mean(v) for v in errors["PCA k=128"].values()])
-    for key, per_variant in errors.items():
-        cols = [float(np.mean(per_variant[name])) for name in VARIANTS]
-        label = key if isinstance(key, str) else f"fast_coverage={key}"
-        print(f"{label:16s}" + "".join(f"{c:12.2f}" for c in cols) +
-              f"{np.mean(cols):10.2f}   / PCA k=128 = {np.mean(cols) / base:.3f}")
+    rows = {key if isinstance(key, str) else f"fast_coverage={key}": per_variant
+            for key, per_variant in errors.items()}
+    print_variant_table(rows, list(VARIANTS),
+                        suffix=lambda label, average: f"   / PCA k=128 = {average / base:.3f}")
 
 
 def tuning(model: str | None, coverages: list[int], clouds: int, threads: int) -> None:
@@ -98,12 +97,10 @@ def tuning(model: str | None, coverages: list[int], clouds: int, threads: int) -
     variants = [name for name in VARIANTS if name in errors[coverages[0]]]
     print(f"tuning split: first {len(items)} clouds, every point, {threads} threads; RMSE "
           "degrees per variant (mean over shapes)")
-    print(f"{'':16s}" + "".join(f"{name:>12s}" for name in variants) + f"{'average':>10s}")
-    for c in coverages:
-        cols = [float(np.mean(errors[c][name])) for name in variants]
-        print(f"{f'fast_coverage={c}':16s}" + "".join(f"{v:12.2f}" for v in cols) +
-              f"{np.mean(cols):10.3f}   time / coverage {coverages[0]} = "
-              f"{seconds[c] / seconds[coverages[0]]:.2f}")
+    ratios = {f"fast_coverage={c}": seconds[c] / seconds[coverages[0]] for c in coverages}
+    print_variant_table(
+        {f"fast_coverage={c}": errors[c] for c in coverages}, variants, average_digits=3,
+        suffix=lambda label, average: f"   time / coverage {coverages[0]} = {ratios[label]:.2f}")
 
 
 def main() -> None:

@@ -24,6 +24,7 @@ import hsurf
 from hsurf.metrics import angle_errors, rmse
 
 from _data import SHARED_DATA
+from _table import print_variant_table
 
 
 def main() -> None:
@@ -65,11 +66,9 @@ def main() -> None:
     print(f"tuning split: {args.shapes} synthetic shapes x {len(VARIANTS)} variants, "
           f"{scored} of each; fast_coverage {engine.fast_coverage}; "
           f"{time.perf_counter() - start:.0f} s")
-    print(f"{'k':>5s}{'fit':>9s}" + "".join(f"{name:>13s}" for name in VARIANTS)
-          + f"{'average':>10s}")
-    for k, fit in rows:
-        cols = [float(np.mean(errors[k, fit][name])) for name in VARIANTS]
-        print(f"{k:5d}{fit:>9s}" + "".join(f"{c:13.2f}" for c in cols) + f"{np.mean(cols):10.3f}")
+    print_variant_table({f"{k:5d}{fit:>9s}": errors[k, fit] for k, fit in rows}, list(VARIANTS),
+                        header=f"{'k':>5s}{'fit':>9s}", label_width=14, width=13,
+                        average_digits=3)
 
 
 if __name__ == "__main__":
