@@ -33,12 +33,17 @@ def pca_normals(points: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray, oriented: bool = False) -> np.ndarray:
-    """Angle in degrees between rows of a and b (unoriented unless `oriented`)."""
+    """(N,) angles in degrees between the rows of a and b (N, 3); unoriented unless `oriented`.
+
+    Computed in float64 as atan2(|a x b|, a . b), which resolves small angles (an arccos of a
+    dot product does not); a zero or NaN row gives NaN, so a check on the angles fails.
+    """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    a = a / np.linalg.norm(a, axis=1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=1, keepdims=True)
-    cos = np.sum(a * b, axis=1)
+    sines = np.linalg.norm(np.cross(a, b), axis=-1)
+    cosines = np.einsum("...i,...i->...", a, b)
     if not oriented:
-        cos = np.abs(cos)
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        cosines = np.abs(cosines)
+    angles = np.degrees(np.arctan2(sines, cosines))
+    degenerate = (np.linalg.norm(a, axis=-1) == 0) | (np.linalg.norm(b, axis=-1) == 0)
+    return np.where(degenerate, np.nan, angles)

@@ -21,6 +21,7 @@ from hsurf.distributed import WORK_FOLDER, Summary, find_inputs, process_tiles
 from hsurf.scene import NORMAL_DIMENSIONS, process_las
 
 from conftest import shared_data
+from reference import angle_deg
 
 distributed = pytest.importorskip("distributed")
 laspy = pytest.importorskip("laspy")
@@ -90,12 +91,6 @@ def normals_of(las) -> np.ndarray:
     return np.stack([np.asarray(las[name]) for name in NORMAL_DIMENSIONS], axis=1)
 
 
-def unoriented_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    cross = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.degrees(np.arctan2(cross, np.abs(np.einsum("ij,ij->i", a, b))))
-
-
 def assert_equals_reference(data, out: Path, autzen_outputs: list[str]) -> None:
     """Outputs keep every input dimension and their normals are the merged run's, as
     test_scene.check_exact states it: < 0.01 deg except float-rounding ties of the P-th and
@@ -119,7 +114,7 @@ def assert_equals_reference(data, out: Path, autzen_outputs: list[str]) -> None:
     np.testing.assert_array_equal(coords, data.points)
     ref = data.reference
     np.testing.assert_array_equal(np.isnan(got).any(axis=1), np.isnan(ref).any(axis=1))
-    angle = unoriented_angle_deg(got, ref)
+    angle = angle_deg(got, ref)
     off = np.flatnonzero(angle >= 0.01)
     assert len(off) < 1e-3 * len(ref), f"{len(off)} points differ by >= 0.01 deg"
     nb, d2 = hsurf.Cloud(data.points).knn(off, P + 1)
@@ -344,7 +339,7 @@ def test_independent_files_ignore_their_neighbours(data, client, tmp_path):
     engine = hsurf.Engine(data.model, threads=1, memory_budget_mb=BUDGET / 4)
     process_las(simple, tmp_path / "alone.las", engine, memory_budget_mb=BUDGET)
     alone = normals_of(laspy.read(tmp_path / "alone.las"))
-    angle = unoriented_angle_deg(normals_of(laspy.read(out / "simple.las")), alone)
+    angle = angle_deg(normals_of(laspy.read(out / "simple.las")), alone)
     assert np.all(angle < 0.01)
 
 
@@ -393,7 +388,7 @@ def test_fast_smoothing_reaches_the_workers_and_the_run_records(data, tmp_path):
         if k in normals:
             np.testing.assert_array_equal(result, normals[k])
         normals[k] = result
-    assert unoriented_angle_deg(normals[0], normals[16]).max() > 0.1
+    assert angle_deg(normals[0], normals[16]).max() > 0.1
     with pytest.raises(hsurf.InputError, match="fast_smoothing"):
         process_tiles(src, tmp_path / "bad", model=head, workers=1, fast_smoothing=-3)
 

@@ -17,6 +17,7 @@ from hsurf.orient import orient_normals
 from hsurf.scene import estimate_tiled, process_las
 
 from conftest import shared_data
+from reference import angle_deg
 
 P = 32  # patch size of the contract model used here (its normals are the patches' PCA normals)
 EPS32 = 2.0**-23
@@ -43,13 +44,6 @@ def read_las_xyz(path) -> np.ndarray:
 
 def read_kitti(path) -> np.ndarray:
     return np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-
-
-def unoriented_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle between lines, in float64 (arccos of a float32 dot cannot resolve < 0.02 deg)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    cross = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.degrees(np.arctan2(cross, np.abs(np.einsum("ij,ij->i", a, b))))
 
 
 class NeighbourSpy:
@@ -100,7 +94,7 @@ def check_exact(points, tiled, reference, sets, max_share=1e-3):
 
     nan_t, nan_r = np.isnan(tiled).any(axis=1), np.isnan(reference).any(axis=1)
     np.testing.assert_array_equal(nan_t, nan_r)
-    angle = unoriented_angle_deg(tiled, reference)
+    angle = angle_deg(tiled, reference)
     off = np.flatnonzero(~nan_r & same & (angle >= 0.01))
     for q in off:
         patch = points[nb[q, :P]]
@@ -221,7 +215,7 @@ def test_laz_in_laz_out_with_viewpoint(engine, tmp_path):
     assert finite.mean() > 0.99
     facing = np.einsum("ij,ij->i", normals[finite].astype(np.float64), viewpoint - points[finite])
     assert np.all(facing >= 0)
-    angle = unoriented_angle_deg(normals, engine.estimate(points))
+    angle = angle_deg(normals, engine.estimate(points))
     assert np.mean(angle[finite] < 0.01) > 0.999
 
 

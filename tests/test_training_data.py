@@ -11,6 +11,8 @@ import pytest
 from hsurf.training.data import corruption, mesh_sampling, pcpnet, shapes
 from hsurf.training.data.surface_sample import SurfaceSample, bounding_box_diagonal
 
+from reference import angle_deg
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 PCPNET_FOLDER = SHARED_DATA / "pcpnet_format"
 BUNNY_MESH = SHARED_DATA / "meshes" / "stanford-bunny.obj"
@@ -20,13 +22,6 @@ def require_shared(path: Path) -> Path:
     if not path.exists():
         pytest.skip("../shared/data not present")
     return path
-
-
-def angle_degrees(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N,) angle between unit vectors a and b (N, 3)."""
-    a, b = a.astype(np.float64), b.astype(np.float64)
-    sines = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.degrees(np.arctan2(sines, np.einsum("ij,ij->i", a, b)))
 
 
 def unit(vectors: np.ndarray) -> np.ndarray:
@@ -84,7 +79,7 @@ def test_random_rotation_is_proper_orthonormal() -> None:
 def test_sphere_normals_are_position_directions() -> None:
     sample = shapes.sphere(0.7).sample(np.random.default_rng(1), 20_000)
     np.testing.assert_allclose(np.linalg.norm(sample.points, axis=1), 0.7, atol=1e-12)
-    assert angle_degrees(sample.normals, unit(sample.points)).max() < 1e-3
+    assert angle_deg(sample.normals, unit(sample.points), oriented=True).max() < 1e-3
     # Archimedes: equal-height zones of a sphere have equal area.
     band = np.abs(sample.points[:, 2]) < 0.35
     assert band.mean() == pytest.approx(0.5, abs=0.015)
@@ -136,7 +131,7 @@ def test_height_field_normals_match_finite_differences() -> None:
     dx = (field.height(xy + [step, 0.0]) - field.height(xy - [step, 0.0])) / (2 * step)
     dy = (field.height(xy + [0.0, step]) - field.height(xy - [0.0, step])) / (2 * step)
     reference = unit(np.column_stack([-dx, -dy, np.ones(len(xy))]))
-    assert angle_degrees(sample.normals, reference).max() < 1e-3
+    assert angle_deg(sample.normals, reference, oriented=True).max() < 1e-3
     assert (np.abs(xy) <= np.asarray(field.half_size) + 1e-12).all()
 
 
@@ -163,7 +158,7 @@ def test_star_shaped_normals_match_geometry(kind: str) -> None:
     sample = solid.sample(rng, 5000)
     assert np.abs(solid.signed_value(sample.points)).max() < 1e-12
     reference = _finite_difference_star_normals(solid, unit(sample.points))
-    assert angle_degrees(sample.normals, reference).max() < 1e-3
+    assert angle_deg(sample.normals, reference, oriented=True).max() < 1e-3
 
 
 def test_star_shaped_sampling_is_uniform_by_area() -> None:
@@ -212,9 +207,10 @@ def test_torus_cylinder_cone_on_surface_outward_and_area_weighted() -> None:
     outer_share = (np.hypot(torus.points[:, 0], torus.points[:, 1]) > 1.0).mean()
     assert outer_share == pytest.approx(0.5 + 0.4 / (math.pi * 1.0), abs=0.01)
     np.testing.assert_allclose(
-        angle_degrees(
+        angle_deg(
             torus.normals,
             unit(torus.points - np.column_stack([unit(torus.points[:, :2]), np.zeros(len(torus))])),
+            oriented=True,
         ),
         0.0,
         atol=1e-3,
@@ -268,7 +264,7 @@ def test_thin_sheet_two_parallel_sides() -> None:
     side = np.where(upward, 1.0, -1.0)[:, None]
     np.testing.assert_allclose(base[:, 2], sheet.base.height(base[:, :2]), atol=1e-6)
     _, base_normals = sheet.base.surface_at(base[:, :2])
-    assert angle_degrees(side * sample.normals, base_normals).max() < 1e-2
+    assert angle_deg(side * sample.normals, base_normals, oriented=True).max() < 1e-2
 
     plate = shapes.SHAPE_KINDS["thin_plate"](rng)
     plate_sample = plate.sample(rng, 10_000)
@@ -492,7 +488,7 @@ def assert_points_on_their_faces(
     assert (residual <= 1e-9 * scale).all()
     assert (u >= -1e-9).all() and (v >= -1e-9).all() and (u + v <= 1 + 1e-9).all()
     face_normals = unit(np.cross(edge_1, edge_2))
-    assert angle_degrees(sample.normals, face_normals).max() < 1e-3
+    assert angle_deg(sample.normals, face_normals, oriented=True).max() < 1e-3
 
 
 def test_tetrahedron_sampling_points_on_faces_with_face_normals() -> None:
