@@ -8,7 +8,12 @@ One training step = forward + hsurf_loss + backward + Adam, batch 32 of 700-poin
   (B, N, N, C) tensor (``expand_gather``), the naive grouping used in much point-cloud code.
 * ``literal``: the published computation written literally (tiled x_i, concatenated edge
   features, [C, G] tiled over neighbours) with the expanded grouping.
-* ``index-bf16``: ``index`` under ``torch.autocast("cpu", dtype=torch.bfloat16)``.
+* ``index-bf16``: ``index`` under ``torch.autocast("cpu", dtype=torch.bfloat16)``, as the
+  training runs: the local aggregation stages in float32 and their few-channel BatchNorms
+  through ``hsurf.training.batch_norm`` (``model.FLOAT32_EDGES_ON_CPU``,
+  ``model.FUSED_BATCH_NORM_MAX_CHANNELS``).
+* ``bf16-all``: ``index-bf16`` with both of those off: every layer follows autocast and every
+  BatchNorm is PyTorch's (the training step before they were added).
 
 Agreement of bf16 with fp32 is printed at the random initial weights (where an untrained
 network's output is chaotic, so train-mode differences look large) and, with
@@ -26,17 +31,19 @@ import copy
 import resource
 import statistics
 import time
-from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 import torch
 from torch import Tensor
 
+import hsurf.training.model as model_module
 from hsurf.training.config import ModelConfig
 from hsurf.training.loss import hsurf_loss
 from hsurf.training.model import HSurfNet, expand_gather, reference_forward
+from hsurf.training.train import point_sin_loss
 
-Forward = Callable[[HSurfNet, Tensor], tuple[Tensor, Tensor]]
+Forward = Callable[[HSurfNet, Tensor], tuple[Tensor, ...]]
 
 
 class ExpandGroupingNet(HSurfNet):
@@ -61,6 +68,18 @@ def make_batch(batch: int, size: int, seed: int = 0) -> tuple[Tensor, Tensor]:
     return pts, gt
 
 
+@contextmanager
+def autocast_everywhere() -> Iterator[None]:
+    """bf16 autocast with the float32 edge stages and the few-channel BatchNorm turned off."""
+    saved = model_module.FLOAT32_EDGES_ON_CPU, model_module.FUSED_BATCH_NORM_MAX_CHANNELS
+    model_module.FLOAT32_EDGES_ON_CPU, model_module.FUSED_BATCH_NORM_MAX_CHANNELS = False, 0
+    try:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            yield
+    finally:
+        model_module.FLOAT32_EDGES_ON_CPU, model_module.FUSED_BATCH_NORM_MAX_CHANNELS = saved
+
+
 def max_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -83,8 +102,11 @@ def run_variant(
     for step in range(warmup + steps):
         t0 = time.perf_counter()
         with autocast():
-            normal, weights = forward(model, x)
-            total, _ = hsurf_loss(normal.float(), weights.float(), x, gt)
+            outputs = forward(model, x)
+            total, _ = hsurf_loss(outputs[0].float(), outputs[1].float(), x, gt)
+            if len(outputs) > 2:  # the point head, weighted as training weights it
+                target = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1)
+                total = total + 0.1 * point_sin_loss(outputs[2].float(), target)
         opt.zero_grad(set_to_none=True)
         total.backward()
         opt.step()
@@ -158,6 +180,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--skip-literal", action="store_true", help="omit the slowest variant")
+    parser.add_argument("--point-head", type=int, choices=[0, 1], default=0,
+                        help="1: the model with the point head, as the training runs have")
     parser.add_argument("--checkpoint", default=None,
                         help="also compare bf16 with fp32 on this trained checkpoint")
     parser.add_argument("--data", default=None, help="data folder for --checkpoint's patches")
@@ -167,7 +191,7 @@ def main() -> None:
     torch.manual_seed(0)
     if args.checkpoint:
         trained_agreement(args.checkpoint, args.data)
-    cfg = ModelConfig(patch_size=args.patch)
+    cfg = ModelConfig(patch_size=args.patch, point_head=args.point_head)
     base = HSurfNet(cfg)
     state = copy.deepcopy(base.state_dict())
     x, gt = make_batch(args.batch, args.patch)
@@ -184,12 +208,14 @@ def main() -> None:
     # Agreement at identical weights (train mode = batch statistics, one forward, no update).
     with torch.no_grad():
         outs = {
-            "index": HSurfNet.forward(fresh(), x),
-            "expand": HSurfNet.forward(fresh(ExpandGroupingNet), x),
+            "index": HSurfNet.forward(fresh(), x)[:2],
+            "expand": HSurfNet.forward(fresh(ExpandGroupingNet), x)[:2],
             "literal": reference_forward(fresh(), x),
         }
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            outs["index-bf16"] = HSurfNet.forward(fresh(), x)
+            outs["index-bf16"] = HSurfNet.forward(fresh(), x)[:2]
+        with autocast_everywhere():
+            outs["bf16-all"] = HSurfNet.forward(fresh(), x)[:2]
     losses = {k: float(hsurf_loss(n.float(), w.float(), x, gt)[0]) for k, (n, w) in outs.items()}
     ref_n, ref_w = outs["index"]
     for k, (n, w) in outs.items():
@@ -205,16 +231,16 @@ def main() -> None:
     # bf16 agreement in eval mode (running statistics instead of batch statistics).
     with torch.no_grad():
         ev = fresh().eval()
-        n32, w32 = ev(x)
+        n32, w32 = ev(x)[:2]
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            n16, w16 = ev(x)
+            n16, w16 = ev(x)[:2]
     ang = angle_deg(n16, n32)
     print(
         f"agreement index-bf16 vs index (eval mode): normals max {ang.max():.2e} deg "
         f"(mean {ang.mean():.2e}), weights max |dw| {(w16.float() - w32).abs().max():.2e}"
     )
 
-    def plain(model: HSurfNet, inp: Tensor) -> tuple[Tensor, Tensor]:
+    def plain(model: HSurfNet, inp: Tensor) -> tuple[Tensor, ...]:
         return model(inp)
 
     def literal(model: HSurfNet, inp: Tensor) -> tuple[Tensor, Tensor]:
@@ -226,6 +252,9 @@ def main() -> None:
     w, s = args.warmup, args.steps
     res = {"index": run_variant("index", fresh(), plain, x, gt, w, s)}
     res["index-bf16"] = run_variant("index-bf16", fresh(), plain, x, gt, w, s, bf16)
+    res["bf16-all"] = run_variant("bf16-all", fresh(), plain, x, gt, w, s, autocast_everywhere)
+    print(f"ratio index-bf16 / bf16-all: "
+          f"{res['index-bf16']['rate'] / res['bf16-all']['rate']:.2f}x")
     res["expand"] = run_variant("expand", fresh(ExpandGroupingNet), plain, x, gt, w, s)
     if not args.skip_literal:
         res["literal"] = run_variant("literal", fresh(), literal, x, gt, w, s)

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor, nn
 
+from .batch_norm import batch_norm_train
 from .config import ModelConfig
 
 __all__ = [
@@ -67,15 +68,29 @@ def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
     return torch.gather(x, 1, index).reshape(b, m, k, c)
 
 
-def _batch_norm(bn: nn.BatchNorm1d, y: Tensor) -> Tensor:
-    """BatchNorm over all leading axes of y (..., C), statistics per channel.
+#: On CPU, training-mode BatchNorm over at most this many channels runs through
+#: :func:`~hsurf.training.batch_norm.batch_norm_train` (PyTorch's kernels are slow for so few
+#: channels: the 12-channel kNN edge tensors); 0 turns that off.
+FUSED_BATCH_NORM_MAX_CHANNELS = 16
+#: On CPU, the local aggregation stages run in float32 under bf16 autocast: their GEMMs are
+#: tiny (12 to 72 input channels), and in float32 their edge tensors skip bf16's casts and
+#: slower elementwise kernels. False: they follow autocast like the other layers.
+FLOAT32_EDGES_ON_CPU = True
 
-    In training the (rows, C) data is handed to the kernel as a (1, C, rows, 1) channels-last
-    view (same memory, no copy), which the CPU kernels process faster than a 2-D input.
+
+def _batch_norm(bn: nn.BatchNorm1d, y: Tensor, relu: bool = False) -> Tensor:
+    """BatchNorm over all leading axes of y (..., C), statistics per channel; then ReLU when
+    ``relu``.
+
+    In training, tensors of few channels on CPU go through :func:`batch_norm_train`; others
+    are handed to the kernel as a (1, C, rows, 1) channels-last view of the (rows, C) data
+    (same memory, no copy), which the CPU kernels process faster than a 2-D input.
     """
     shape = y.shape
     y2 = y.reshape(-1, shape[-1])
     if bn.training and bn.momentum is not None and bn.track_running_stats:
+        if y.device.type == "cpu" and shape[-1] <= FUSED_BATCH_NORM_MAX_CHANNELS:
+            return batch_norm_train(bn, y2, relu=relu).reshape(shape)
         assert bn.num_batches_tracked is not None
         bn.num_batches_tracked.add_(1)
         out = nnf.batch_norm(
@@ -88,13 +103,15 @@ def _batch_norm(bn: nn.BatchNorm1d, y: Tensor) -> Tensor:
             bn.momentum,
             bn.eps,
         )
-        return out.squeeze(-1).squeeze(0).t().reshape(shape)
-    return bn(y2).reshape(shape)
+        out = out.squeeze(-1).squeeze(0).t().reshape(shape)
+    else:
+        out = bn(y2).reshape(shape)
+    return nnf.relu(out) if relu else out
 
 
 def _bn_relu(bn: nn.BatchNorm1d, x: Tensor) -> Tensor:
     """ReLU(BN(x)) for x of shape (..., C)."""
-    return nnf.relu(_batch_norm(bn, x))
+    return _batch_norm(bn, x, relu=True)
 
 
 class _Dense(nn.Module):
@@ -112,7 +129,7 @@ class _Dense(nn.Module):
     def post(self, y: Tensor) -> Tensor:
         """BatchNorm + ReLU of a pre-activation ``y`` of shape (..., Cout)."""
         if self.bn is not None:
-            y = _batch_norm(self.bn, y)
+            return _batch_norm(self.bn, y, relu=self.relu)
         return nnf.relu(y) if self.relu else y
 
     def forward(self, x: Tensor) -> Tensor:
@@ -147,7 +164,15 @@ class LocalAggregation(nn.Module):
         self.out_channels = c + cfg.la_layers * g
 
     def forward(self, x: Tensor, pos: Tensor, idx: Tensor, group: GroupFn) -> Tensor:
-        """x: (B, N, Cin), pos: (B, N, 3), idx: (B, N, k) -> (B, N, Cout)."""
+        """x: (B, N, Cin), pos: (B, N, 3), idx: (B, N, k) -> (B, N, Cout).
+
+        Under CPU autocast the stage runs in float32 (:data:`FLOAT32_EDGES_ON_CPU`)."""
+        if FLOAT32_EDGES_ON_CPU and x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return self._forward(x.float(), pos.float(), idx, group)
+        return self._forward(x, pos, idx, group)
+
+    def _forward(self, x: Tensor, pos: Tensor, idx: Tensor, group: GroupFn) -> Tensor:
         c = self.channels
         x = self.trans(x)  # (B, N, c)
         w, b = self.layer_first.linear.weight, self.layer_first.linear.bias
