@@ -134,7 +134,8 @@ def angle_deg(a: Tensor, b: Tensor) -> Tensor:
 
 
 def trained_agreement(checkpoint: str, data: str | None, batches: int = 4) -> None:
-    """fp32 vs bf16 training step on a trained checkpoint: outputs, loss and gradients."""
+    """fp32 vs bf16 (and bf16-all) training step on a trained checkpoint: outputs, loss and
+    gradients."""
     import numpy as np
 
     from hsurf.training.dataset import DataConfig, TrainingStream
@@ -148,11 +149,17 @@ def trained_agreement(checkpoint: str, data: str | None, batches: int = 4) -> No
                             np.random.default_rng(5))
     weights = copy.deepcopy(model.state_dict())
 
-    def step(bf16: bool, x: Tensor, n: Tensor) -> tuple[Tensor, float, Tensor]:
+    contexts: dict[str, Callable[[], AbstractContextManager[object]]] = {
+        "fp32": nullcontext,
+        "bf16": lambda: torch.autocast("cpu", dtype=torch.bfloat16),
+        "bf16-all": autocast_everywhere,
+    }
+
+    def step(variant: str, x: Tensor, n: Tensor) -> tuple[Tensor, float, Tensor]:
         net = copy.deepcopy(model)
         net.load_state_dict(weights)
         net.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with contexts[variant]():
             out = net(x)
         loss, _ = hsurf_loss(out[0].float(), out[1].float(), x, n)
         loss.backward()
@@ -164,12 +171,14 @@ def trained_agreement(checkpoint: str, data: str | None, batches: int = 4) -> No
     for _ in range(batches):
         patches, normals = stream.next_batch(32)[:2]
         x, n = torch.from_numpy(patches), torch.from_numpy(normals)
-        n32, l32, g32 = step(False, x, n)
-        n16, l16, g16 = step(True, x, n)
-        ang = angle_deg(n16, n32)
-        cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
-        print(f"  bf16 vs fp32: normals max {ang.max():.3f} deg (mean {ang.mean():.3f}), "
-              f"loss {l16:.5f} vs {l32:.5f}, gradient cosine {cos:.4f}", flush=True)
+        n32, l32, g32 = step("fp32", x, n)
+        for variant in ("bf16", "bf16-all"):
+            n16, l16, g16 = step(variant, x, n)
+            ang = angle_deg(n16, n32)
+            cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
+            print(f"  {variant:>8} vs fp32: normals max {ang.max():.3f} deg "
+                  f"(mean {ang.mean():.3f}), loss {l16:.5f} vs {l32:.5f}, "
+                  f"gradient cosine {cos:.4f}", flush=True)
 
 
 def main() -> None:
