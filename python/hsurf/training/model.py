@@ -73,8 +73,8 @@ def gather_neighbours(x: Tensor, idx: Tensor) -> Tensor:
 #: channels: the 12-channel kNN edge tensors); 0 turns that off.
 FUSED_BATCH_NORM_MAX_CHANNELS = 16
 #: On CPU, the local aggregation stages run in float32 under bf16 autocast: their GEMMs are
-#: tiny (12 to 72 input channels), and in float32 their edge tensors skip bf16's casts and
-#: slower elementwise kernels. False: they follow autocast like the other layers.
+#: tiny (at most 72 input and 24 output channels), and in float32 their edge tensors skip
+#: bf16's casts and slower elementwise kernels. False: they follow autocast like the others.
 FLOAT32_EDGES_ON_CPU = True
 
 
