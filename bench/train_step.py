@@ -41,7 +41,7 @@ import hsurf.training.model as model_module
 from hsurf.training.config import ModelConfig
 from hsurf.training.loss import hsurf_loss
 from hsurf.training.model import HSurfNet, expand_gather, reference_forward
-from hsurf.training.train import point_sin_loss
+from hsurf.training.train import training_loss
 
 Forward = Callable[[HSurfNet, Tensor], tuple[Tensor, ...]]
 
@@ -103,10 +103,9 @@ def run_variant(
         t0 = time.perf_counter()
         with autocast():
             outputs = forward(model, x)
-            total, _ = hsurf_loss(outputs[0].float(), outputs[1].float(), x, gt)
-            if len(outputs) > 2:  # the point head, weighted as training weights it
-                target = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1)
-                total = total + 0.1 * point_sin_loss(outputs[2].float(), target)
+            points = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1) \
+                if len(outputs) > 2 else None  # the point head's targets
+            total, _ = training_loss(outputs, x, gt, points)
         opt.zero_grad(set_to_none=True)
         total.backward()
         opt.step()

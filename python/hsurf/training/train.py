@@ -79,6 +79,20 @@ def point_sin_loss(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(torch.cross(pred, truth, dim=-1), dim=-1).mean()
 
 
+def training_loss(outputs: tuple[torch.Tensor, ...], patches: torch.Tensor,
+                  normals: torch.Tensor, point_normals: torch.Tensor | None = None,
+                  point_loss_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+    """The loss a training step minimises: :func:`hsurf_loss` of the seed normal and weights,
+    plus ``point_loss_weight * 0.1 *`` :func:`point_sin_loss` of the point head's (B, M, 3)
+    output against ``point_normals`` when the model has one. Returns (loss, parts)."""
+    loss, parts = hsurf_loss(outputs[0].float(), outputs[1].float(), patches, normals)
+    if len(outputs) > 2 and point_normals is not None:
+        point_sin = point_sin_loss(outputs[2].float(), point_normals)
+        loss = loss + point_loss_weight * 0.1 * point_sin
+        parts = {**parts, "point_sin": point_sin.detach()}
+    return loss, parts
+
+
 def _schedule(config: TrainConfig) -> dict:
     """The fields of `config` that decide what is trained (all but threads and bookkeeping)."""
     skip = {"threads", "val_every_patches", "log_every_steps", "checkpoint_every_minutes"}
@@ -328,12 +342,9 @@ class Trainer:
                     group["lr"] = learning_rate(cfg, self.patches_seen)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                     outputs = self.model(x)
-                loss, parts = hsurf_loss(outputs[0].float(), outputs[1].float(), x, n)
-                if len(outputs) > 2:
-                    point_sin = point_sin_loss(outputs[2].float(),
-                                               torch.from_numpy(batch[2]).to(self.device))
-                    loss = loss + cfg.point_loss_weight * 0.1 * point_sin
-                    parts = {**parts, "point_sin": point_sin.detach()}
+                point_normals = (torch.from_numpy(batch[2]).to(self.device)
+                                 if len(outputs) > 2 else None)
+                loss, parts = training_loss(outputs, x, n, point_normals, cfg.point_loss_weight)
                 loss_value = float(loss.detach())
                 if not math.isfinite(loss_value):
                     raise FloatingPointError(f"loss became {loss_value} at step {self.step}")
