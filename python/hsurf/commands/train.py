@@ -49,6 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--from-checkpoint", type=Path, default=None,
                         help="start from this checkpoint (weights.pt or checkpoint.pt)")
+    parser.add_argument("--retain-freed-memory", action=argparse.BooleanOptionalAction,
+                        default=True,
+                        help="keep freed memory in the process for reuse (glibc's malloc on "
+                        "Linux; no effect elsewhere): on virtual machines, where page faults "
+                        "are slow, training steps run faster; the process keeps its peak "
+                        "memory (default: on)")
     parser.add_argument("--quiet", action="store_true")
 
 

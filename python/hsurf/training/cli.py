@@ -8,6 +8,7 @@ import signal
 
 from .config import ModelConfig
 from .dataset import DataConfig
+from .memory import retain_freed_memory
 from .train import TrainConfig, Trainer, load_checkpoint
 
 
@@ -30,6 +31,8 @@ def run_training(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "retain_freed_memory", False) and retain_freed_memory():
+        print("freed memory is kept in the process for reuse (--no-retain-freed-memory: off)")
     run_dir = args.run_dir
     source = args.from_checkpoint
     for name in ("checkpoint.pt", "weights.pt"):
