@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import subprocess
 import sys
@@ -11,16 +10,12 @@ import sys
 import pytest
 
 from hsurf.commands import train as train_command
+from hsurf.training.memory import load_glibc
 
 
 def _is_glibc() -> bool:
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    return hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallinfo2")
+    libc = load_glibc()
+    return libc is not None and hasattr(libc, "mallinfo2")  # mallinfo2: glibc >= 2.33
 
 
 # Runs in a child process (the setting lasts for the whole process): allocates and frees a
@@ -76,7 +71,7 @@ def test_large_blocks_stay_in_the_heap_after_free() -> None:
 def test_no_effect_without_glibc() -> None:
     from hsurf.training.memory import retain_freed_memory
 
-    assert retain_freed_memory() is False
+    assert retain_freed_memory() is False  # and changes nothing
 
 
 def test_train_command_retains_by_default_and_can_opt_out() -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import ctypes
 import sys
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["load_glibc", "retain_freed_memory"]
 
 # mallopt parameters, from glibc's <malloc.h>.
 _M_TRIM_THRESHOLD = -1
@@ -25,6 +25,17 @@ _M_MMAP_MAX = -4
 #: the largest trim threshold mallopt takes (a C int): up to 2 GiB free at the top of the heap
 #: stays mapped.
 _TRIM_THRESHOLD_MAX = 2**31 - 1
+
+
+def load_glibc() -> ctypes.CDLL | None:
+    """The process's C library when it is glibc (on Linux), else None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+    return libc if hasattr(libc, "gnu_get_libc_version") else None
 
 
 def retain_freed_memory() -> bool:
@@ -35,13 +46,8 @@ def retain_freed_memory() -> bool:
     the call are unaffected. Returns True when both settings were applied; False, changing
     nothing, where the C library is not glibc (macOS, Windows, musl).
     """
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    if not hasattr(libc, "gnu_get_libc_version") or not hasattr(libc, "mallopt"):
+    libc = load_glibc()
+    if libc is None or not hasattr(libc, "mallopt"):
         return False
     libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     libc.mallopt.restype = ctypes.c_int
