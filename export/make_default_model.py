@@ -163,6 +163,8 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         f"{'yes' if st['model_config'].get('point_head') else 'no'}, learning rate "
         f"{learning_rate(TrainConfig.from_dict(st['schedule']), st['from_patches']):.0e} "
         f"at its start, decay every {st['schedule']['decay_every_patches']:,} patches"
+        + (f", point loss weight {st['schedule'].get('point_loss_weight', 1.0):g}"
+           if st['model_config'].get('point_head') else "")
         for st in stages)
     stage_val = ""
     sizes = [st["model_config"]["patch_size"] for st in stages]

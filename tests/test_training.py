@@ -379,3 +379,43 @@ def test_cli_resume_can_start_a_weight_average(trained_run, tmp_path, capsys):
 
     assert json.loads(hsurf.Engine(out, threads=1).metadata["hsurf.training"])["weights"] == \
         "latest"
+
+
+def test_cli_resume_can_set_the_point_loss_weight(trained_run, tmp_path):
+    import shutil
+
+    from hsurf import cli
+    from hsurf.training.train import TrainConfig, load_checkpoint
+
+    run, trainer, _ = trained_run
+    assert trainer.train_config.point_loss_weight == 1.0
+    shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88",
+                     "--point-loss-weight", "3", "--threads", "1", "--quiet"]) == 0
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["patches_seen"] == 88 and state["train_config"]["point_loss_weight"] == 3.0
+    assert [st["schedule"]["point_loss_weight"] for st in state["stages"]][-2:] == [1.0, 3.0]
+    # Resuming without the flag keeps the run's setting.
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "96",
+                     "--threads", "1", "--quiet"]) == 0
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["train_config"]["point_loss_weight"] == 3.0
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="point_loss_weight"):
+            TrainConfig(point_loss_weight=bad)
+
+
+def test_training_loss_weights_the_point_head_term():
+    from hsurf.training.train import point_sin_loss, training_loss
+
+    torch.manual_seed(0)
+    patches = torch.randn(4, 32, 3)
+    normals = torch.nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    points = torch.nn.functional.normalize(torch.randn(4, 8, 3), dim=-1)
+    outputs = (torch.nn.functional.normalize(torch.randn(4, 3), dim=-1), torch.rand(4, 8),
+               torch.nn.functional.normalize(torch.randn(4, 8, 3), dim=-1))
+    base, _ = training_loss(outputs[:2], patches, normals)
+    for weight in (0.0, 1.0, 3.0):
+        loss, parts = training_loss(outputs, patches, normals, points, weight)
+        expected = base + weight * 0.1 * point_sin_loss(outputs[2], points)
+        torch.testing.assert_close(loss, expected)
+        assert "point_sin" in parts

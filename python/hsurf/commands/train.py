@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "per-step decay, e.g. 0.999 (about the last 1,000 steps); exports use "
                         "it; 0 turns it off; default: off for a new run, the run's setting "
                         "when resuming")
+    parser.add_argument("--point-loss-weight", type=float, default=None,
+                        help="weight of the point head's term in the loss (the term is this x "
+                        "0.1 x its mean sine error; the seed head's is 0.1 x its own); "
+                        "default: 1 for a new run, the run's setting when resuming")
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")

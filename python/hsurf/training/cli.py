@@ -12,6 +12,10 @@ from .memory import retain_freed_memory
 from .train import TrainConfig, Trainer, load_checkpoint
 
 
+def _or_default(value: float | None, default: float) -> float:
+    return default if value is None else value
+
+
 def _stop_on_signal(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -53,6 +57,7 @@ def _run(args: argparse.Namespace) -> int:
             "val_every_patches": args.val_every_patches,
             "bf16": getattr(args, "bf16", None),
             "ema_decay": getattr(args, "ema_decay", None),
+            "point_loss_weight": getattr(args, "point_loss_weight", None),
         }.items() if v is not None}
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **overrides,
                                               "threads": args.threads})
@@ -73,6 +78,7 @@ def _run(args: argparse.Namespace) -> int:
             threads=args.threads,
             bf16=bool(getattr(args, "bf16", None)),
             ema_decay=getattr(args, "ema_decay", None) or 0.0,
+            point_loss_weight=_or_default(getattr(args, "point_loss_weight", None), 1.0),
         )
         data_config = DataConfig(data_dir=data_dir)
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)

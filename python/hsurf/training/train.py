@@ -61,6 +61,9 @@ class TrainConfig:
     ema_decay: float = 0.0  #: per-step decay of the weight average (0: none; see above)
 
     def __post_init__(self) -> None:
+        if not (self.point_loss_weight >= 0.0 and math.isfinite(self.point_loss_weight)):
+            raise ValueError(f"point_loss_weight must be a finite number >= 0, "
+                             f"got {self.point_loss_weight!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
 
