@@ -381,7 +381,7 @@ def test_cli_resume_can_start_a_weight_average(trained_run, tmp_path, capsys):
         "latest"
 
 
-def test_cli_resume_can_set_the_point_loss_weight(trained_run, tmp_path):
+def test_cli_resume_can_set_the_point_loss_weight(trained_run, tmp_path, capsys):
     import shutil
 
     from hsurf import cli
@@ -402,6 +402,11 @@ def test_cli_resume_can_set_the_point_loss_weight(trained_run, tmp_path):
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="point_loss_weight"):
             TrainConfig(point_loss_weight=bad)
+    for text in ("-1", "nan", "inf", "x"):
+        with pytest.raises(SystemExit):
+            cli.main(["train", "--run-dir", str(tmp_path), "--point-loss-weight", text])
+        assert (f"--point-loss-weight: expected a finite number >= 0, got '{text}'"
+                in capsys.readouterr().err)
 
 
 def test_training_loss_weights_the_point_head_term():

@@ -20,6 +20,17 @@ def _decay(text: str) -> float:
     return value
 
 
+def _non_negative(text: str) -> float:
+    """A --point-loss-weight value: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value >= 0.0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", type=Path, required=True,
                         help="folder for checkpoints and log.jsonl; resumes if it has one")
@@ -39,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "per-step decay, e.g. 0.999 (about the last 1,000 steps); exports use "
                         "it; 0 turns it off; default: off for a new run, the run's setting "
                         "when resuming")
-    parser.add_argument("--point-loss-weight", type=float, default=None,
+    parser.add_argument("--point-loss-weight", type=_non_negative, default=None,
                         help="weight of the point head's term in the loss (the term is this x "
                         "0.1 x its mean sine error; the seed head's is 0.1 x its own); "
                         "default: 1 for a new run, the run's setting when resuming")
