@@ -12,10 +12,6 @@ from .memory import retain_freed_memory
 from .train import TrainConfig, Trainer, load_checkpoint
 
 
-def _or_default(value: float | None, default: float) -> float:
-    return default if value is None else value
-
-
 def _stop_on_signal(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -78,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
             threads=args.threads,
             bf16=bool(getattr(args, "bf16", None)),
             ema_decay=getattr(args, "ema_decay", None) or 0.0,
-            point_loss_weight=_or_default(getattr(args, "point_loss_weight", None), 1.0),
+            point_loss_weight=1.0 if args.point_loss_weight is None else args.point_loss_weight,
         )
         data_config = DataConfig(data_dir=data_dir)
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
