@@ -20,7 +20,11 @@ network's output is chaotic, so train-mode differences look large) and, with
 ``--checkpoint``, for trained weights on real training patches in train mode (batch
 statistics): normal angles, loss and the cosine between the two gradients.
 
-Run:  python3 bench/train_step.py [--steps 5 --warmup 3]
+The header says whether the CPU has bfloat16 instructions: without them PyTorch emulates bf16
+and ``index-bf16`` is slower than ``index`` (``hsurf train`` then warns). Freed memory is
+kept in the process as ``hsurf train`` keeps it, unless ``--no-retain-freed-memory``.
+
+Run:  python3 bench/train_step.py [--steps 5 --warmup 3] [--point-head 1] [--skip-literal]
       [--checkpoint training_runs/p256/weights.pt --data ../shared/data]
 """
 
@@ -40,7 +44,9 @@ from torch import Tensor
 import hsurf.training.model as model_module
 from hsurf.training.config import ModelConfig
 from hsurf.training.loss import hsurf_loss
+from hsurf.training.memory import retain_freed_memory
 from hsurf.training.model import HSurfNet, expand_gather, reference_forward
+from hsurf.training.precision import cpu_has_native_bf16
 from hsurf.training.train import training_loss
 
 Forward = Callable[[HSurfNet, Tensor], tuple[Tensor, ...]]
@@ -193,7 +199,12 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None,
                         help="also compare bf16 with fp32 on this trained checkpoint")
     parser.add_argument("--data", default=None, help="data folder for --checkpoint's patches")
+    parser.add_argument("--retain-freed-memory", action=argparse.BooleanOptionalAction,
+                        default=True, help="glibc keeps freed memory, as `hsurf train` does "
+                        "by default (bench/train_memory.py measures the difference)")
     args = parser.parse_args()
+    if args.retain_freed_memory:
+        retain_freed_memory()
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -203,9 +214,11 @@ def main() -> None:
     base = HSurfNet(cfg)
     state = copy.deepcopy(base.state_dict())
     x, gt = make_batch(args.batch, args.patch)
+    native = {True: "yes", False: "no (emulated)", None: "unknown"}[cpu_has_native_bf16()]
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, "
-        f"patch {args.patch}, {args.warmup} warm-up + {args.steps} timed steps"
+        f"patch {args.patch}, {args.warmup} warm-up + {args.steps} timed steps; "
+        f"bfloat16 instructions on this CPU: {native}"
     )
 
     def fresh(cls: type[HSurfNet] = HSurfNet) -> HSurfNet:

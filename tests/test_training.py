@@ -335,22 +335,28 @@ def test_resuming_an_unchanged_run_adds_no_stage(trained_run, tmp_path):
     assert len(same.stages) == 1
 
 
-def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path):
+def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path, monkeypatch, capsys):
     import shutil
 
     from hsurf import cli
+    from hsurf.training import precision
     from hsurf.training.train import load_checkpoint
 
     run, trainer, _ = trained_run
     assert not trainer.train_config.bf16
     shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    # On a CPU without bfloat16 instructions the run goes on, with a warning.
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)
     assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88", "--bf16",
                      "--threads", "1", "--quiet"]) == 0
+    assert "no bfloat16 instructions" in capsys.readouterr().err
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert state["patches_seen"] == 88 and state["train_config"]["bf16"] is True
-    # Resuming without the flag keeps the run's setting.
+    # Resuming without the flag keeps the run's setting; with bf16 hardware, no warning.
+    monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: True)
     assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "96",
                      "--threads", "1", "--quiet"]) == 0
+    assert "bfloat16" not in capsys.readouterr().err
     assert load_checkpoint(tmp_path / "checkpoint.pt")["train_config"]["bf16"] is True
 
 

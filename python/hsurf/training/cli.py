@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import sys
 
 from .config import ModelConfig
 from .dataset import DataConfig
 from .memory import retain_freed_memory
+from .precision import slow_bf16_warning
 from .train import TrainConfig, Trainer, load_checkpoint
 
 
@@ -78,6 +80,9 @@ def _run(args: argparse.Namespace) -> int:
         )
         data_config = DataConfig(data_dir=data_dir)
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
+    warning = slow_bf16_warning(train_config.bf16, trainer.device)
+    if warning:
+        print(warning, file=sys.stderr)
     if source is not None:
         trainer.load(source)
         print(f"resumed from {source} at step {trainer.step} "
