@@ -179,6 +179,26 @@ def test_public_smoothing_takes_any_normals_and_follows_the_formula():
     np.testing.assert_allclose(hsurf.smooth_normals(points, scaled, k=1), unit, atol=1e-6)
 
 
+def test_public_smoothing_normalises_in_blocks_with_the_same_result(monkeypatch):
+    import hsurf.smoothing as smoothing
+
+    points, exact = noisy_sphere(500, seed=22, noise=0.01)
+    gen = np.random.default_rng(23)
+    scaled = perturbed(exact, 10.0, seed=24).astype(np.float64) * gen.uniform(0.1, 9.0, (500, 1))
+    scaled[[3, 250]] = np.nan
+    scaled[[4, 499]] = 0.0
+    scaled[5] *= 1e300
+    whole = {k: hsurf.smooth_normals(points, scaled, k=k) for k in (1, 24)}
+    assert np.isnan(whole[1][[3, 4, 250, 499]]).all()
+    monkeypatch.setattr(smoothing, "UNIT_BLOCK_ROWS", 7)  # 72 blocks, the last one short
+    for k, want in whole.items():
+        np.testing.assert_array_equal(hsurf.smooth_normals(points, scaled, k=k), want)
+    # Infinite rows are all counted, wherever they are; the first one is named.
+    scaled[[12, 13, 480]] = np.inf
+    with pytest.raises(hsurf.InputError, match="infinite values in 3 row.*row 12"):
+        hsurf.smooth_normals(points, scaled)
+
+
 @pytest.mark.parametrize(("change", "message"), [
     ({"normals": np.zeros((10, 3))}, r"shape \(500, 3\)"),
     ({"normals": np.full((500, 3), "a")}, "real numbers"),

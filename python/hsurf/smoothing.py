@@ -65,8 +65,16 @@ def smooth_normals(
                                         fit=fit)
 
 
+#: rows normalised per block in float64 (24 MiB of working copy each, whatever N is)
+UNIT_BLOCK_ROWS = 1 << 20
+
+
 def _unit_normals(normals: object, n: int) -> np.ndarray:
-    """(n, 3) float32 unit rows of `normals`; NaN rows where unknown (NaN or zero length)."""
+    """(n, 3) float32 unit rows of `normals`; NaN rows where unknown (NaN or zero length).
+
+    Works through blocks of :data:`UNIT_BLOCK_ROWS` rows, so the float64 working copy stays
+    small beside the (n, 3) float32 result at any n.
+    """
     try:
         array = np.asarray(normals)
     except (TypeError, ValueError) as exc:
@@ -75,13 +83,22 @@ def _unit_normals(normals: object, n: int) -> np.ndarray:
         raise InputError(f"normals must have shape ({n}, 3) like the points, got {array.shape}")
     if array.dtype.kind not in "iuf":
         raise InputError(f"normals must be real numbers, got dtype {array.dtype}")
-    unit = array.astype(np.float64)
-    if np.isinf(unit).any():
-        rows = np.flatnonzero(np.isinf(unit).any(axis=1))
+    result = np.empty((n, 3), dtype=np.float32)
+    infinite_rows: list[np.ndarray] = []
+    for start in range(0, n, UNIT_BLOCK_ROWS):
+        block = array[start:start + UNIT_BLOCK_ROWS].astype(np.float64)
+        infinite = np.isinf(block).any(axis=1)
+        if infinite.any():
+            infinite_rows.append(start + np.flatnonzero(infinite))
+        if infinite_rows:
+            continue  # only counting them now, for the error
+        with np.errstate(invalid="ignore", divide="ignore"):
+            block /= np.abs(block).max(axis=1, keepdims=True)  # no overflow in 1e300s' norm
+            block /= np.linalg.norm(block, axis=1, keepdims=True)
+        block[~np.isfinite(block).all(axis=1)] = np.nan  # NaN rows and zero rows
+        result[start:start + len(block)] = block
+    if infinite_rows:
+        rows = np.concatenate(infinite_rows)
         raise InputError(f"normals contain infinite values in {rows.size} row(s), e.g. row "
                          f"{rows[0]}")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        unit /= np.abs(unit).max(axis=1, keepdims=True)  # no overflow in the norm of 1e300s
-        unit /= np.linalg.norm(unit, axis=1, keepdims=True)
-    unit[~np.isfinite(unit).all(axis=1)] = np.nan  # NaN rows and zero rows
-    return unit.astype(np.float32)
+    return result
