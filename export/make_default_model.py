@@ -195,6 +195,7 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     else:
         weights_text = "those of the last step."
     speed = results["training_speed"]
+    precision = "bf16 autocast" if speed.get("bf16", True) else "float32"
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
     fast_note = ""
@@ -214,7 +215,7 @@ HSurf-Net (NeurIPS 2022) with patch size {config['patch_size']} (published: 700)
 {config['knn']}, otherwise the published widths; point head: {head}
 (patch-to-patch "fast" mode). Configuration: `hsurf.config` in the file's metadata.
 Why this configuration: {why} Training steps measured by this script (batch 32,
-{speed['threads']} threads, bf16 autocast as the run trains): {speed_text}.
+{speed['threads']} threads, {precision} as the run trains): {speed_text}.
 
 ## Training
 - Data: {json.dumps(state.get('data_description'))}
@@ -332,7 +333,8 @@ def main() -> None:
     results = measure(output, data_config, args.threads, settings)
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),
-                                               args.threads)
+                                               args.threads,
+                                               bf16=bool(state["train_config"].get("bf16")))
     meta = hsurf.Engine(output, threads=1).metadata
     (MODELS / "MODEL_CARD.md").write_text(card_text(meta, state, results))
     (MODELS / "MODEL_CARD.json").write_text(json.dumps(
