@@ -196,6 +196,8 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         weights_text = "those of the last step."
     speed = results["training_speed"]
     precision = "bf16 autocast" if speed.get("bf16", True) else "float32"
+    if speed.get("point_head"):
+        precision += ", point head included,"
     speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
     fast_note = ""
@@ -265,19 +267,27 @@ at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbour
 """
 
 
-def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True) -> dict:
-    """Training patches/s (forward + loss + backward + Adam, batch 32) per patch size."""
+def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True,
+                   model_config: dict | None = None) -> dict:
+    """Training patches/s (forward + loss + backward + Adam, batch 32) per patch size.
+
+    The network is the run's (`model_config`, point head included) at each patch size, trained
+    as ``hsurf train`` trains it: its loss, `bf16` autocast or float32, freed memory kept.
+    """
     import torch
 
     from hsurf.training.config import ModelConfig
-    from hsurf.training.loss import hsurf_loss
+    from hsurf.training.memory import retain_freed_memory
     from hsurf.training.model import HSurfNet
+    from hsurf.training.train import training_loss
 
+    retain_freed_memory()  # runs last: the accuracy and speed figures above are unaffected
     torch.set_num_threads(threads)
     rates = {}
     for size in patch_sizes:
         torch.manual_seed(0)
-        model = HSurfNet(ModelConfig(patch_size=size)).train()
+        config = ModelConfig.from_dict({**(model_config or {}), "patch_size": size})
+        model = HSurfNet(config).train()
         optimizer = torch.optim.Adam(model.parameters(), lr=5e-4)
         x = torch.nn.functional.normalize(torch.randn(32, size, 3), dim=-1)
         x[:, 0] = 0.0
@@ -286,14 +296,17 @@ def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True
         for _ in range(3):
             t0 = time.perf_counter()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                normal, weights = model(x)[:2]
-            loss, _ = hsurf_loss(normal.float(), weights.float(), x, gt)
+                outputs = model(x)
+            points = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1) \
+                if len(outputs) > 2 else None  # the point head's targets
+            loss, _ = training_loss(outputs, x, gt, points)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             times.append(time.perf_counter() - t0)
         rates[size] = 32 / min(times[1:])
-    return {"rates": rates, "threads": threads, "bf16": bf16}
+    return {"rates": rates, "threads": threads, "bf16": bf16,
+            "point_head": bool(config.point_head)}
 
 
 def main() -> None:
@@ -334,7 +347,8 @@ def main() -> None:
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),
                                                args.threads,
-                                               bf16=bool(state["train_config"].get("bf16")))
+                                               bf16=bool(state["train_config"].get("bf16")),
+                                               model_config=state["model_config"])
     meta = hsurf.Engine(output, threads=1).metadata
     (MODELS / "MODEL_CARD.md").write_text(card_text(meta, state, results))
     (MODELS / "MODEL_CARD.json").write_text(json.dumps(
