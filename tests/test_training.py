@@ -200,6 +200,7 @@ def test_point_head_trains_and_exports(tmp_path):
     trainer = Trainer(tmp_path / "run", cfg, train_cfg, DATA)
     metrics = trainer.train(progress=False)
     assert "points:clean" in metrics and np.isfinite(metrics["points:clean"])
+    assert np.isfinite(metrics["points_merged:clean"])
     out = tmp_path / "p2p.onnx"
     export_checkpoint(tmp_path / "run" / "checkpoint.pt", out)
     engine = hsurf.Engine(out)
@@ -430,3 +431,39 @@ def test_training_loss_weights_the_point_head_term():
         expected = base + weight * 0.1 * point_sin_loss(outputs[2], points)
         torch.testing.assert_close(loss, expected)
         assert "point_sin" in parts
+
+
+def test_validation_weighs_point_errors_as_fast_mode_merges_them():
+    from hsurf.training.dataset import ValidationSet
+    from hsurf.training.train import evaluate, merge_weights
+
+    gen = np.random.default_rng(5)
+    patches = gen.normal(size=(3, 6, 3)).astype(np.float32)
+    patches[:, 0] = 0.0
+    order = np.argsort(np.linalg.norm(patches, axis=-1), axis=1)
+    patches = np.take_along_axis(patches, order[..., None], axis=1)
+    weights = merge_weights(patches[:, :4])
+    d = np.linalg.norm(patches[:, :4], axis=-1)
+    np.testing.assert_allclose(weights, np.exp(-2 * (d / d[:, -1:]) ** 2))
+    assert np.all(weights[:, 0] == 1.0) and np.allclose(weights[:, -1], np.exp(-2.0))
+    assert np.all(merge_weights(np.zeros((1, 4, 3))) == 1.0)  # all at the seed: no 0 / 0
+
+    class Constant(torch.nn.Module):  # predicts +z everywhere
+        def forward(self, x):
+            b = x.shape[0]
+            z = torch.tensor([0.0, 0.0, 1.0]).expand(b, 3)
+            return z, torch.ones(b, x.shape[1]), z[:, None].expand(b, 4, 3)
+
+    # Point j of each patch has a truth tilted by j * 10 degrees from +z: error j * 10.
+    tilt = np.radians(10.0 * np.arange(4))
+    truth = np.stack([np.sin(tilt), np.zeros(4), np.cos(tilt)], axis=-1)
+    point_truth = np.broadcast_to(truth, (3, 4, 3)).astype(np.float32)
+    seed_truth = np.tile([0.0, 0.0, 1.0], (3, 1)).astype(np.float32)
+    validation = ValidationSet({"clean": (patches, seed_truth)}, ["s"], {"clean": point_truth})
+    out = evaluate(Constant(), validation, torch.device("cpu"))
+    errors = np.broadcast_to(10.0 * np.arange(4), (3, 4))
+    np.testing.assert_allclose(out["points:clean"], np.sqrt(np.mean(errors**2)), rtol=1e-4)
+    np.testing.assert_allclose(out["points_merged:clean"],
+                               np.sqrt(np.sum(weights * errors**2) / np.sum(weights)), rtol=1e-4)
+    assert out["points_merged:clean"] < out["points:clean"]  # far points count less
+    assert out["clean"] < 1e-3

@@ -125,7 +125,9 @@ def evaluate(model: HSurfNet, validation: ValidationSet, device: torch.device,
              batch_size: int = 64) -> dict[str, float]:
     """Unoriented angle RMSE (degrees) per variant, and of the patch's PCA axis for reference;
     with point normals in `validation`, also of the point head over each patch's M nearest
-    points (``points:`` keys). One forward pass per batch serves both."""
+    points (``points:`` keys, every point counting alike) and the same errors weighted as fast
+    mode's merge weighs each prediction (``points_merged:`` keys: weight exp(-2 (d/r)^2), d the
+    point's distance to the seed, r the M-th point's). One forward pass per batch serves all."""
     was_training = model.training
     model.eval()
     out: dict[str, float] = {}
@@ -142,19 +144,40 @@ def evaluate(model: HSurfNet, validation: ValidationSet, device: torch.device,
         pca = np.degrees(np.arccos(np.clip(np.abs(normals[:, 2]), 0, 1)))
         out[f"pca_patch:{name}"] = float(np.sqrt(np.mean(pca**2)))
         if validation.point_normals:
-            points[f"points:{name}"] = _rmse_degrees(np.concatenate(point_preds),
-                                                     validation.point_normals[name])
+            truth = validation.point_normals[name]
+            errors = _angles_degrees(np.concatenate(point_preds), truth)
+            points[f"points:{name}"] = float(np.sqrt(np.mean(errors**2)))
+            weights = merge_weights(patches[:, :truth.shape[1]])
+            points[f"points_merged:{name}"] = float(np.sqrt(np.sum(weights * errors**2)
+                                                            / np.sum(weights)))
     out["average"] = float(np.mean([out[name] for name in validation.variants]))
     out.update(points)
     model.train(was_training)
     return out
 
 
-def _rmse_degrees(pred: np.ndarray, truth: np.ndarray) -> float:
-    """Unoriented angle RMSE (degrees) between (..., 3) predictions and ground truths."""
+def merge_weights(points: np.ndarray) -> np.ndarray:
+    """(B, M) fast mode's merge weights of (B, M, 3) patch points sorted by distance to the seed.
+
+    exp(-2 (d / r)^2), d = a point's distance to the seed (the origin), r = the last point's,
+    as ``cpp/src/engine.cpp`` weighs each point-head prediction (reach = M).
+    """
+    d = np.linalg.norm(points, axis=-1)
+    r = d[:, -1:]
+    t = np.divide(d, r, out=np.zeros_like(d), where=r > 0)
+    return np.exp(-2.0 * t**2)
+
+
+def _angles_degrees(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Unoriented angles (degrees) between (..., 3) predictions and ground truths."""
     cos = np.abs(np.sum(pred * truth, axis=-1)) / (
         np.linalg.norm(pred, axis=-1) * np.linalg.norm(truth, axis=-1))
-    return float(np.sqrt(np.mean(np.degrees(np.arccos(np.clip(cos, 0, 1))) ** 2)))
+    return np.degrees(np.arccos(np.clip(cos, 0, 1)))
+
+
+def _rmse_degrees(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Unoriented angle RMSE (degrees) between (..., 3) predictions and ground truths."""
+    return float(np.sqrt(np.mean(_angles_degrees(pred, truth) ** 2)))
 
 
 class Trainer:
