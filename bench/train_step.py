@@ -47,7 +47,7 @@ from hsurf.training.loss import hsurf_loss
 from hsurf.training.memory import retain_freed_memory
 from hsurf.training.model import HSurfNet, expand_gather, reference_forward
 from hsurf.training.precision import cpu_has_native_bf16
-from hsurf.training.train import training_loss
+from hsurf.training.train import seed_point_targets, training_loss
 
 Forward = Callable[[HSurfNet, Tensor], tuple[Tensor, ...]]
 
@@ -109,8 +109,7 @@ def run_variant(
         t0 = time.perf_counter()
         with autocast():
             outputs = forward(model, x)
-            points = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1) \
-                if len(outputs) > 2 else None  # the point head's targets
+            points = seed_point_targets(outputs, gt)
             total, _ = training_loss(outputs, x, gt, points)
         opt.zero_grad(set_to_none=True)
         total.backward()

@@ -279,7 +279,7 @@ def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True
     from hsurf.training.config import ModelConfig
     from hsurf.training.memory import retain_freed_memory
     from hsurf.training.model import HSurfNet
-    from hsurf.training.train import training_loss
+    from hsurf.training.train import seed_point_targets, training_loss
 
     retain_freed_memory()  # runs last: the accuracy and speed figures above are unaffected
     torch.set_num_threads(threads)
@@ -297,16 +297,15 @@ def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True
             t0 = time.perf_counter()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                 outputs = model(x)
-            points = gt.unsqueeze(1).expand(-1, outputs[2].shape[1], -1) \
-                if len(outputs) > 2 else None  # the point head's targets
+            points = seed_point_targets(outputs, gt)
             loss, _ = training_loss(outputs, x, gt, points)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             times.append(time.perf_counter() - t0)
         rates[size] = 32 / min(times[1:])
-    return {"rates": rates, "threads": threads, "bf16": bf16,
-            "point_head": bool(config.point_head)}
+    point_head = bool(ModelConfig.from_dict(model_config or {}).point_head)
+    return {"rates": rates, "threads": threads, "bf16": bf16, "point_head": point_head}
 
 
 def main() -> None:

@@ -433,6 +433,18 @@ def test_training_loss_weights_the_point_head_term():
         assert "point_sin" in parts
 
 
+def test_seed_point_targets_repeat_the_seed_normal_over_the_point_head():
+    from hsurf.training.train import seed_point_targets
+
+    normals = torch.nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    seed, weights = torch.zeros(4, 3), torch.zeros(4, 8)
+    targets = seed_point_targets((seed, weights, torch.zeros(4, 8, 3)), normals)
+    assert targets.shape == (4, 8, 3)
+    for m in range(8):
+        assert torch.equal(targets[:, m], normals)
+    assert seed_point_targets((seed, weights), normals) is None  # no point head
+
+
 def test_validation_weighs_point_errors_as_fast_mode_merges_them():
     from hsurf.training.dataset import ValidationSet
     from hsurf.training.train import evaluate, merge_weights

@@ -96,6 +96,16 @@ def training_loss(outputs: tuple[torch.Tensor, ...], patches: torch.Tensor,
     return loss, parts
 
 
+def seed_point_targets(outputs: tuple[torch.Tensor, ...],
+                       normals: torch.Tensor) -> torch.Tensor | None:
+    """Targets for the point head when only each patch's seed normal is known: the (B, 3)
+    `normals` repeated over the head's M points as a (B, M, 3) view, or None when the model
+    has no point head. Benchmarks use it to time a full step without per-point truths."""
+    if len(outputs) <= 2:
+        return None
+    return normals.unsqueeze(1).expand(-1, outputs[2].shape[1], -1)
+
+
 def _schedule(config: TrainConfig) -> dict:
     """The fields of `config` that decide what is trained (all but threads and bookkeeping)."""
     skip = {"threads", "val_every_patches", "log_every_steps", "checkpoint_every_minutes"}
