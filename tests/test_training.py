@@ -174,6 +174,52 @@ def test_export_parity_and_engine(trained_run, tmp_path):
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
 
 
+def test_export_runs_the_weights_at_another_patch_size(trained_run, tmp_path):
+    import json
+
+    from hsurf.training.export import export_checkpoint
+    from hsurf.training.train import model_from_checkpoint
+
+    run, _, _ = trained_run
+    out = tmp_path / "at48.onnx"
+    export_checkpoint(run / "checkpoint.pt", out, patch_size=48)
+    engine = hsurf.Engine(out, threads=1)
+    meta = engine.metadata
+    assert meta["hsurf.patch_size"] == "48"
+    assert json.loads(meta["hsurf.config"])["patch_size"] == 48
+    assert json.loads(meta["hsurf.training"])["trained_patch_size"] == 32
+    # The same weights in a network built for 48 points give the engine's normals.
+    trained, _ = model_from_checkpoint(run / "checkpoint.pt")
+    resized = HSurfNet(ModelConfig.from_dict({**TINY.to_dict(), "patch_size": 48})).eval()
+    resized.load_state_dict(trained.state_dict())
+    points = np.random.default_rng(1).normal(size=(400, 3)).astype(np.float32)
+    cloud = hsurf.Cloud(points, threads=1)
+    queries = np.arange(0, 400, 40)
+    patches, rotations, _ = cloud.patches(queries, 48)
+    with torch.no_grad():
+        local = resized(torch.from_numpy(patches))[0].numpy()
+    expected = np.einsum("bij,bj->bi", rotations, local)
+    got = engine.estimate(cloud, indices=queries)
+    cosine = np.abs(np.sum(expected * got, axis=1)) / np.linalg.norm(expected, axis=1)
+    assert np.all(cosine > 1 - 1e-5)
+    same = tmp_path / "at32.onnx"
+    export_checkpoint(run / "checkpoint.pt", same, patch_size=32)
+    assert "trained_patch_size" not in json.loads(
+        hsurf.Engine(same, threads=1).metadata["hsurf.training"])
+
+
+@pytest.mark.parametrize("size, message", [(30, "divisible by 4"), (16, "4 \\* knn"),
+                                           (True, "must be an integer")])
+def test_export_rejects_a_patch_size_the_model_cannot_run(trained_run, tmp_path, size,
+                                                          message):
+    from hsurf.training.export import export_checkpoint
+
+    run, _, _ = trained_run
+    with pytest.raises(hsurf.InputError, match=message):
+        export_checkpoint(run / "checkpoint.pt", tmp_path / "bad.onnx", patch_size=size)
+    assert not list(tmp_path.iterdir())
+
+
 def test_export_refuses_a_model_that_fails_parity(trained_run, tmp_path, monkeypatch):
     from hsurf.training import export
 

@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", choices=WEIGHT_CHOICES, default="auto",
                         help="the run's weight average (if it kept one: auto) or the weights "
                         "of its last step")
+    parser.add_argument("--patch-size", type=int, default=None,
+                        help="points per patch to run the weights at (default: the size they "
+                             "trained at; the layers work per point, so any multiple of 4 of "
+                             "at least 4 x kNN works)")
     parser.add_argument("--chunk", type=int, default=1,
                         help="patches per step of the exported graph's loop (1, cache-friendly "
                              "on CPUs); 0 = one whole-batch graph (better on GPUs)")
@@ -29,5 +33,6 @@ def run(args: argparse.Namespace) -> int:
     from ..training.export import export_checkpoint
 
     print(export_checkpoint(args.checkpoint, args.output, data_dir=args.data, name=args.name,
-                            chunk=args.chunk, weights=args.weights))
+                            chunk=args.chunk, weights=args.weights,
+                            patch_size=args.patch_size))
     return 0

@@ -108,14 +108,34 @@ def measure_bytes_per_patch(model_path: Path, patch_size: int) -> int:
     return int(result.stdout.strip().splitlines()[-1])
 
 
+def _at_patch_size(model: torch.nn.Module, model_config: dict) -> torch.nn.Module:
+    """`model`'s weights in a network built for ``model_config["patch_size"]`` (eval mode)."""
+    from .config import ModelConfig
+    from .model import HSurfNet
+
+    try:
+        config = ModelConfig.from_dict(model_config)
+    except ValueError as error:
+        raise InputError(f"cannot run this checkpoint at that patch size: {error}") from None
+    resized = HSurfNet(config)
+    resized.load_state_dict(model.state_dict())
+    return resized.eval()
+
+
 def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathLike[str],
                       data_dir: str | os.PathLike[str] | None = None,
                       name: str | None = None, chunk: int = DEFAULT_CHUNK,
-                      weights: str = "auto") -> str:
+                      weights: str = "auto", patch_size: int | None = None) -> str:
     """Exports `checkpoint` to `output` after the parity check; returns a report (text).
 
     `weights`: as in :func:`~hsurf.training.train.model_from_checkpoint` (by default the
     run's weight average when it kept one); the summary in the metadata records the choice.
+
+    `patch_size`: points per patch the exported model runs at (default: the size the
+    checkpoint trained at; a multiple of 4, at least 4 x the model's kNN). Every layer works
+    per point or per (point, neighbour) pair, so the same weights run at any size; the
+    metadata's ``hsurf.training`` records the trained size as ``trained_patch_size`` when the
+    two differ.
 
     `chunk`: patches per Scan iteration of the graph (>= 1), or 0 for a graph over the whole
     dynamic batch (better where large batches pay, e.g. on a GPU).
@@ -126,7 +146,14 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathL
 
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 0:
         raise InputError(f"chunk must be an integer >= 0, not {chunk!r}")
+    if patch_size is not None and (isinstance(patch_size, bool)
+                                   or not isinstance(patch_size, int)):
+        raise InputError(f"patch_size must be an integer, not {patch_size!r}")
     model, state = model_from_checkpoint(checkpoint, weights)
+    trained_patch_size = int(state["model_config"]["patch_size"])
+    if patch_size is not None and patch_size != trained_patch_size:
+        state["model_config"] = {**state["model_config"], "patch_size": patch_size}
+        model = _at_patch_size(model, state["model_config"])
     patch_size = int(state["model_config"]["patch_size"])
     point_head = bool(state["model_config"].get("point_head", 0))
     wrapper = _ContractWrapper(model).eval()
@@ -146,6 +173,8 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathL
             "last_validation": history[-1] if history else None,
             "weights": state["exported_weights"],
         }
+        if patch_size != trained_patch_size:
+            summary["trained_patch_size"] = trained_patch_size
         if state["exported_weights"] == "average":
             summary["average"] = state["average"]  # its decay and the step it began at
         # At least the patch and its results (the RSS growth can round to 0 when chunked).
