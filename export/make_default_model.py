@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -283,10 +284,11 @@ def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True
 
     retain_freed_memory()  # runs last: the accuracy and speed figures above are unaffected
     torch.set_num_threads(threads)
+    base = ModelConfig.from_dict(model_config or {})
     rates = {}
     for size in patch_sizes:
         torch.manual_seed(0)
-        config = ModelConfig.from_dict({**(model_config or {}), "patch_size": size})
+        config = dataclasses.replace(base, patch_size=size)
         model = HSurfNet(config).train()
         optimizer = torch.optim.Adam(model.parameters(), lr=5e-4)
         x = torch.nn.functional.normalize(torch.randn(32, size, 3), dim=-1)
@@ -304,8 +306,7 @@ def training_speed(patch_sizes: tuple[int, ...], threads: int, bf16: bool = True
             optimizer.step()
             times.append(time.perf_counter() - t0)
         rates[size] = 32 / min(times[1:])
-    point_head = bool(ModelConfig.from_dict(model_config or {}).point_head)
-    return {"rates": rates, "threads": threads, "bf16": bf16, "point_head": point_head}
+    return {"rates": rates, "threads": threads, "bf16": bf16, "point_head": bool(base.point_head)}
 
 
 def main() -> None:
