@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import struct
+import warnings
 
 import numpy as np
 import pytest
@@ -103,6 +104,17 @@ def test_text_variants(tmp_path):
     (tmp_path / "rgb.xyz").write_text("1 2 3 255 0 0\n4 5 6 0 128 0\n")
     _, attributes = hsurf.read(tmp_path / "rgb.xyz")
     assert "normals" not in attributes and len(attributes) == 3  # colours are not normals
+
+
+def test_text_file_without_rows_reads_as_empty_without_a_warning(tmp_path):
+    (tmp_path / "h.xyz").write_text("# no points yet\nx y z nx ny nz\n")
+    (tmp_path / "abc.xyz").write_text("a b c\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # NumPy's "input contained no data" must not leak out
+        points, attributes = hsurf.read(tmp_path / "h.xyz")
+        with pytest.raises(PointCloudFileError, match="must be x y z"):
+            hsurf.read(tmp_path / "abc.xyz")
+    assert points.shape == (0, 3) and attributes["normals"].shape == (0, 3)
 
 
 @pytest.mark.parametrize("content, message", [

@@ -13,6 +13,7 @@ attributes are not written (use .ply, .pcd, .las or .npy).
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -67,8 +68,11 @@ def read_xyz(path: Path) -> tuple[np.ndarray, Attributes]:
     """Points (N, 3) float64 and attributes (extra columns as float64 (N,) arrays)."""
     skip, delimiter, names, count = _layout(path)
     try:
-        data = np.loadtxt(path, dtype=np.float64, comments=list(_COMMENTS), delimiter=delimiter,
-                          skiprows=skip, ndmin=2)
+        with warnings.catch_warnings():
+            # A file of comments or a header only is an empty cloud, not a warning.
+            warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
+            data = np.loadtxt(path, dtype=np.float64, comments=list(_COMMENTS),
+                              delimiter=delimiter, skiprows=skip, ndmin=2)
     except ValueError as exc:
         raise PointCloudFileError(f"{path}: not a table of numbers: {exc}") from exc
     if data.size == 0:
