@@ -166,6 +166,9 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         f"at its start, decay every {st['schedule']['decay_every_patches']:,} patches"
         + (f", point loss weight {st['schedule'].get('point_loss_weight', 1.0):g}"
            if st['model_config'].get('point_head') else "")
+        + (", density variants (uniform, gradient, striped) "
+           + " / ".join(f"{w:g}" for w in st["density_weights"])
+           if "density_weights" in st else "")
         for st in stages)
     stage_val = ""
     sizes = [st["model_config"]["patch_size"] for st in stages]

@@ -271,7 +271,8 @@ def test_resuming_with_another_patch_size_records_a_new_stage(trained_run, tmp_p
     run, trainer, _ = trained_run
     assert trainer.stages == [{"from_step": 0, "from_patches": 0,
                                "model_config": TINY.to_dict(),
-                               "schedule": trainer.stages[0]["schedule"]}]
+                               "schedule": trainer.stages[0]["schedule"],
+                               "density_weights": list(DATA.density_weights)}]
     same = Trainer(tmp_path / "same", TINY, trainer.train_config, DATA)
     same.load(run / "weights.pt")
     assert same.stages == trainer.stages
@@ -374,12 +375,55 @@ def test_resuming_an_unchanged_run_adds_no_stage(trained_run, tmp_path):
     run, trainer, _ = trained_run
     same = Trainer(tmp_path, TINY, trainer.train_config, DATA)
     state = torch.load(run / "checkpoint.pt", weights_only=False)
-    # A checkpoint from before ema_decay existed: its stage lacks the field.
+    # A checkpoint from before ema_decay and the stages' data mix: its stage lacks both.
     for stage in state["stages"]:
         stage["schedule"].pop("ema_decay")
+        stage.pop("density_weights")
     torch.save(state, tmp_path / "old.pt")
     same.load(tmp_path / "old.pt")
     assert len(same.stages) == 1
+
+
+def test_cli_resume_can_set_the_density_weights(trained_run, tmp_path, capsys):
+    """--density-weights changes the mix of density variants a resumed run trains on, and the
+    change is a new stage; without the flag a resumed run keeps its mix."""
+    import shutil
+
+    from hsurf import cli
+    from hsurf.training.train import load_checkpoint
+
+    run, _, _ = trained_run
+    shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    before = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88",
+                     "--density-weights", "0.2", "0.3", "0.5", "--threads", "1",
+                     "--quiet"]) == 0
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert tuple(state["data_config"]["density_weights"]) == (0.2, 0.3, 0.5)
+    assert len(state["stages"]) == len(before["stages"]) + 1
+    assert state["stages"][-1]["density_weights"] == [0.2, 0.3, 0.5]
+    assert state["stages"][-1]["from_patches"] == before["patches_seen"]
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "96",
+                     "--threads", "1", "--quiet"]) == 0
+    again = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert tuple(again["data_config"]["density_weights"]) == (0.2, 0.3, 0.5)
+    assert again["stages"][-1]["density_weights"] == [0.2, 0.3, 0.5]
+    for bad in (["0", "0", "0"], ["-1", "1", "1"], ["nan", "1", "1"], ["1", "1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(["train", "--run-dir", str(tmp_path), "--density-weights", *bad])
+        assert exit_info.value.code == 2
+    assert "at least one weight must be above 0" in capsys.readouterr().err
+
+
+def test_density_weights_choose_the_training_clouds():
+    """With all weight on the striped variant every pool member is a striped cloud."""
+    from dataclasses import replace
+
+    stream = TrainingStream(replace(DATA, density_weights=(0.0, 0.0, 1.0)), 32,
+                            np.random.default_rng(0))
+    for _ in range(4):
+        stream.next_batch(4)
+    assert [member.label.rsplit("/", 1)[1] for member in stream.pool] == ["striped"] * 3
 
 
 def test_cli_resume_can_switch_to_bf16(trained_run, tmp_path, monkeypatch, capsys):

@@ -21,7 +21,7 @@ def _decay(text: str) -> float:
 
 
 def _non_negative(text: str) -> float:
-    """A --point-loss-weight value: a finite number >= 0."""
+    """A --point-loss-weight or --density-weights value: a finite number >= 0."""
     try:
         value = float(text)
     except ValueError:
@@ -29,6 +29,17 @@ def _non_negative(text: str) -> float:
     if not (value >= 0.0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
     return value
+
+
+class _DensityWeights(argparse.Action):
+    """--density-weights U G S: three numbers >= 0, not all zero."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        weights = tuple(values)  # type: ignore[call-overload]
+        if not sum(weights) > 0:
+            parser.error(f"{option_string}: at least one weight must be above 0")
+        setattr(namespace, self.dest, weights)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,6 +65,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the point head's term in the loss (the term is this x "
                         "0.1 x its mean sine error; the seed head's is 0.1 x its own); "
                         "default: 1 for a new run, the run's setting when resuming")
+    parser.add_argument("--density-weights", type=_non_negative, nargs=3, default=None,
+                        action=_DensityWeights,
+                        metavar=("UNIFORM", "GRADIENT", "STRIPED"),
+                        help="relative shares of the density variants among the training "
+                        "clouds (striped ones give patches cut off on one side); default: "
+                        "0.7 0.15 0.15 for a new run, the run's setting when resuming (a "
+                        "change is recorded as a new stage)")
     parser.add_argument("--max-minutes", type=float, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")

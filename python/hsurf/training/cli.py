@@ -32,6 +32,14 @@ def run_training(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
 
 
+def _density_weights(args: argparse.Namespace) -> tuple[float, float, float] | None:
+    """The run's --density-weights (uniform, gradient, striped), or None when not given."""
+    weights = getattr(args, "density_weights", None)
+    if weights is None:
+        return None
+    return (float(weights[0]), float(weights[1]), float(weights[2]))
+
+
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "retain_freed_memory", False) and retain_freed_memory():
         print("freed memory is kept in the process for reuse (--no-retain-freed-memory: off)")
@@ -59,8 +67,9 @@ def _run(args: argparse.Namespace) -> int:
         }.items() if v is not None}
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **overrides,
                                               "threads": args.threads})
-        if data_dir:
-            data_config = DataConfig.from_dict({**data_config.to_dict(), "data_dir": data_dir})
+        data_overrides = {k: v for k, v in {
+            "data_dir": data_dir, "density_weights": _density_weights(args)}.items() if v}
+        data_config = DataConfig.from_dict({**data_config.to_dict(), **data_overrides})
     else:
         fields = {"patch_size": args.patch_size}
         if args.model_config:
@@ -79,6 +88,9 @@ def _run(args: argparse.Namespace) -> int:
             point_loss_weight=1.0 if args.point_loss_weight is None else args.point_loss_weight,
         )
         data_config = DataConfig(data_dir=data_dir)
+        if _density_weights(args):
+            data_config = DataConfig.from_dict(
+                {**data_config.to_dict(), "density_weights": _density_weights(args)})
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
     warning = slow_bf16_warning(train_config.bf16, trainer.device)
     if warning:

@@ -276,10 +276,14 @@ class Trainer:
         self.history = list(state.get("history", []))
         self.stages = checkpoint_stages(state)
         last = self.stages[-1]
-        # (A stage recorded before a field existed holds the field's default.)
+        # (A stage recorded before a field existed holds the field's default; one recorded
+        # before stages held the data mix trained on the checkpoint's.)
         before = _schedule(TrainConfig.from_dict(last["schedule"]))
-        if (last["model_config"], before) != (self.model_config.to_dict(),
-                                              _schedule(self.train_config)):
+        mix_before = list(last.get("density_weights") or DataConfig.from_dict(
+            state.get("data_config") or {}).density_weights)
+        if (last["model_config"], before, mix_before) != (
+                self.model_config.to_dict(), _schedule(self.train_config),
+                list(self.data_config.density_weights)):
             self.stages.append(self._stage())
         # The average restarts when the model changes (a new head or patch size).
         same_model = state["model_config"] == self.model_config.to_dict() and not missing
@@ -297,7 +301,8 @@ class Trainer:
     def _stage(self) -> dict:
         return {"from_step": self.step, "from_patches": self.patches_seen,
                 "model_config": self.model_config.to_dict(),
-                "schedule": _schedule(self.train_config)}
+                "schedule": _schedule(self.train_config),
+                "density_weights": list(self.data_config.density_weights)}
 
     # ----------------------------------------------------------------- training
     @torch.no_grad()
