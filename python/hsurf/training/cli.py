@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -32,14 +33,6 @@ def run_training(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
 
 
-def _density_weights(args: argparse.Namespace) -> tuple[float, float, float] | None:
-    """The run's --density-weights (uniform, gradient, striped), or None when not given."""
-    weights = getattr(args, "density_weights", None)
-    if weights is None:
-        return None
-    return (float(weights[0]), float(weights[1]), float(weights[2]))
-
-
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "retain_freed_memory", False) and retain_freed_memory():
         print("freed memory is kept in the process for reuse (--no-retain-freed-memory: off)")
@@ -49,6 +42,8 @@ def _run(args: argparse.Namespace) -> int:
         if source is None and (run_dir / name).is_file():
             source = run_dir / name
     data_dir = str(args.data.resolve()) if args.data else None
+    # (uniform, gradient, striped) shares, already checked by the parser; None keeps the run's
+    density = getattr(args, "density_weights", None)
     if source is not None:
         state = load_checkpoint(source)
         model_fields = dict(state["model_config"])
@@ -68,8 +63,8 @@ def _run(args: argparse.Namespace) -> int:
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **overrides,
                                               "threads": args.threads})
         data_overrides = {k: v for k, v in {
-            "data_dir": data_dir, "density_weights": _density_weights(args)}.items() if v}
-        data_config = DataConfig.from_dict({**data_config.to_dict(), **data_overrides})
+            "data_dir": data_dir, "density_weights": density}.items() if v is not None}
+        data_config = dataclasses.replace(data_config, **data_overrides)
     else:
         fields = {"patch_size": args.patch_size}
         if args.model_config:
@@ -88,9 +83,8 @@ def _run(args: argparse.Namespace) -> int:
             point_loss_weight=1.0 if args.point_loss_weight is None else args.point_loss_weight,
         )
         data_config = DataConfig(data_dir=data_dir)
-        if _density_weights(args):
-            data_config = DataConfig.from_dict(
-                {**data_config.to_dict(), "density_weights": _density_weights(args)})
+        if density is not None:
+            data_config = dataclasses.replace(data_config, density_weights=density)
     trainer = Trainer(run_dir, model_config, train_config, data_config, device=args.device)
     warning = slow_bf16_warning(train_config.bf16, trainer.device)
     if warning:
