@@ -121,10 +121,18 @@ def print_table(results: dict) -> None:
         print(f"{method}: {rate:.0f} points/s with {results['threads']} thread(s)")
 
 
+def _row_order(method: str) -> tuple:
+    """hsurf rows first (by name), then PCA by k (a table read back from JSON is sorted)."""
+    if method.startswith("PCA k="):
+        return (1, int(method.removeprefix("PCA k=")), method)
+    return (0, 0, method)
+
+
 def _markdown_table(table: dict) -> str:
     cols = [*VARIANTS, "average"]
     lines = ["| method | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
-    for method, row in table.items():
+    for method in sorted(table, key=_row_order):
+        row = table[method]
         lines.append(f"| {method} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + " |")
     return "\n".join(lines)
 
@@ -135,7 +143,8 @@ def _verdicts(table: dict) -> str:
     best_pca = {c: min(table[f"PCA k={k}"][c] for k in PCA_K) for c in cols}
     pca128 = table["PCA k=128"]["average"]
     verdicts = []
-    for method, row in table.items():
+    for method in sorted(table, key=_row_order):
+        row = table[method]
         if not method.startswith("hsurf"):
             continue
         wins = [c for c in cols if row[c] < best_pca[c]]
@@ -147,16 +156,65 @@ def _verdicts(table: dict) -> str:
     return "\n".join(verdicts)
 
 
+#: Rows of the trainer's validation records: (key prefix, what the row measures).
+TRAINER_ROWS = (
+    ("", "seed normal"),
+    ("points:", "point head, each patch's points"),
+    ("points_merged:", "point head, weighted as fast mode merges"),
+    ("pca_patch:", "PCA axis of the patch (reference)"),
+)
+
+
+def weights_prefix(meta: dict) -> str:
+    """Key prefix of the shipped weights in the trainer's validation records: "average:"
+    when the file holds the run's weight average, "" when it holds the last step's."""
+    training = json.loads(meta["hsurf.training"])
+    return "average:" if training.get("weights") == "average" else ""
+
+
+def trainer_validation_table(record: dict, prefix: str) -> str:
+    """Markdown table of one validation record of the run, for the weights `prefix` names
+    (the PCA row is the same for any weights). Rows the record lacks are left out."""
+    cols = [*VARIANTS, "average"]
+    lines = ["| measure | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
+    for key, title in TRAINER_ROWS:
+        full = key if key == "pca_patch:" else prefix + key
+        values = [record.get(full + v) for v in VARIANTS]
+        if any(v is None for v in values):
+            continue
+        values.append(float(np.mean(values)))
+        lines.append(f"| {title} | " + " | ".join(f"{v:.2f}" for v in values) + " |")
+    return "\n".join(lines)
+
+
+def wall_time_text(state: dict) -> str:
+    """The run's optimisation time, split by the machines it was recorded on."""
+    total = state.get("wall_seconds") or 0.0
+    per_machine = state.get("hardware_seconds") or {}
+    if not per_machine:
+        return (f"{total / 3600:.2f} h (the checkpoint names only the machine of its last "
+                f"session, {state.get('hardware')}; it predates the record of time per machine)")
+    parts = [f"{seconds / 3600:.2f} h on {machine}" for machine, seconds in per_machine.items()]
+    unrecorded = total - sum(per_machine.values())
+    if unrecorded > 60:
+        parts.append(f"{unrecorded / 3600:.2f} h before the run recorded time per machine")
+    return f"{total / 3600:.2f} h: " + "; ".join(parts)
+
+
 def card_text(meta: dict, state: dict, results: dict) -> str:
     model = results["rmse"]["hsurf"]
     fewest, most = results["points_per_cloud"]
-    hours = (state.get("wall_seconds") or 0) / 3600
     history = state.get("history") or []
     last = history[-1] if history else {}
+    prefix = weights_prefix(meta)
     config = json.loads(meta["hsurf.config"])
     head = "yes" if config.get("point_head") else "no"
     tc = state["train_config"]
-    last_val = json.dumps({k: round(v, 2) for k, v in last.items() if isinstance(v, float)})
+    kind = "the weight average" if prefix else "the last step"
+    last_val = (f"at {last['patches_seen']:,} patches, patch size "
+                f"{last.get('patch_size', state['model_config']['patch_size'])}, the weights "
+                f"shipped here ({kind}; unoriented RMSE, degrees, in the patch frame):\n\n"
+                + trainer_validation_table(last, prefix) + "\n") if last else "none.\n"
     stages = checkpoint_stages(state)
     stage_text = "\n".join(
         f"  - from {st['from_patches']:,} patches (step {st['from_step']:,}): patch size "
@@ -173,14 +231,18 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     stage_val = ""
     sizes = [st["model_config"]["patch_size"] for st in stages]
     if len(set(sizes)) > 1:
-        stage_val = ("- Last validation at each patch size (same split, patch-frame RMSE: "
-                     "average, clean, 1.2 % noise):\n")
+        stage_val = ("- Last validation at each patch size (same split, seed normal in the patch "
+                     "frame, RMSE: average, clean, 1.2 % noise; the shipped kind of weights "
+                     "where the record has them):\n")
         for size in dict.fromkeys(sizes):
             rec = last_validation_at(state, size)
             if rec:
-                stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches: "
-                              f"{rec['average']:.2f}, {rec['clean']:.2f}, "
-                              f"{rec['noise_1.2%']:.2f}\n")
+                pre = prefix if prefix + "clean" in rec else ""
+                kind = "weight average" if pre else "last step"
+                mean = float(np.mean([rec[pre + v] for v in VARIANTS]))
+                stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches ({kind}): "
+                              f"{mean:.2f}, {rec[pre + 'clean']:.2f}, "
+                              f"{rec[pre + 'noise_1.2%']:.2f}\n")
         why = (f"training began at patch {sizes[0]}: for the same CPU time a smaller patch sees "
                "more training patches. Every layer works per point or per (point, neighbour) "
                "pair, so the same weights run at any patch size; the run went on at patch "
@@ -202,7 +264,8 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     precision = "bf16 autocast" if speed.get("bf16", True) else "float32"
     if speed.get("point_head"):
         precision += ", point head included,"
-    speed_text = ", ".join(f"patch {p}: {r:.1f} patches/s" for p, r in speed["rates"].items())
+    speed_text = ", ".join(f"patch {p}: {speed['rates'][p]:.1f} patches/s"
+                           for p in sorted(speed["rates"], key=int))
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
     fast_note = ""
     for coverage, smoothing in results.get("fast_settings", ()):
@@ -235,9 +298,8 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
   and earlier changes only in its `log.jsonl`):
 {stage_text}
 - Weights: {weights_text}
-- Wall time of the optimisation steps: {hours:.2f} h on {state.get('hardware')}.
-- Last validation recorded by the run (patch-frame RMSE, degrees): {last_val}
-{stage_val}
+- Wall time of the optimisation steps: {wall_time_text(state)}.
+{stage_val}- Last validation recorded by the run, {last_val}
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 Through the native engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults
 `fast_coverage` = {DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}, fit
@@ -327,6 +389,10 @@ def main() -> None:
     parser.add_argument("--fast-smoothing", type=int, nargs="+", default=[DEFAULT_SMOOTHING],
                         metavar="K", help="... and at each of these smoothings (default: "
                         f"{DEFAULT_SMOOTHING}, the engine's default; 0: none)")
+    parser.add_argument("--card-only", action="store_true",
+                        help="rewrite the model card of the shipped model from CHECKPOINT (the "
+                        "one it was exported from) and the measurements already in "
+                        "MODEL_CARD.json; measures and exports nothing")
     parser.add_argument("--measure-only", type=Path, default=None, metavar="MODEL",
                         help="print the validation table of MODEL (.onnx) and write nothing; "
                         "CHECKPOINT gives the data configuration")
@@ -342,8 +408,20 @@ def main() -> None:
     if args.measure_only:
         print_table(measure(args.measure_only, data_config, args.threads, settings))
         return
-    name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     output = MODELS / "default.onnx"
+    if args.card_only:
+        meta = hsurf.Engine(output, threads=1).metadata
+        training = json.loads(meta["hsurf.training"])
+        card = json.loads((MODELS / "MODEL_CARD.json").read_text())
+        if ((training["patches_seen"], training["steps"]) != (state["patches_seen"], state["step"])
+                or card["model_name"] != meta["hsurf.model_name"]):
+            parser.error(f"{args.checkpoint} ({state['patches_seen']:,} patches) is not the "
+                         f"checkpoint {meta['hsurf.model_name']} was exported from "
+                         f"({training['patches_seen']:,} patches), or MODEL_CARD.json is not "
+                         "its card")
+        write_card(meta, state, card["validation"])
+        return
+    name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name,
                             weights=args.weights))
     results = measure(output, data_config, args.threads, settings)
@@ -352,7 +430,11 @@ def main() -> None:
                                                args.threads,
                                                bf16=bool(state["train_config"].get("bf16")),
                                                model_config=state["model_config"])
-    meta = hsurf.Engine(output, threads=1).metadata
+    write_card(hsurf.Engine(output, threads=1).metadata, state, results)
+
+
+def write_card(meta: dict, state: dict, results: dict) -> None:
+    """Writes MODEL_CARD.md and MODEL_CARD.json of the shipped model and prints the card."""
     (MODELS / "MODEL_CARD.md").write_text(card_text(meta, state, results))
     (MODELS / "MODEL_CARD.json").write_text(json.dumps(
         {"model_name": meta["hsurf.model_name"], "patches_seen": state["patches_seen"],

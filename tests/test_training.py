@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -24,6 +26,7 @@ from hsurf.training.model import HSurfNet  # noqa: E402
 from hsurf.training.train import (  # noqa: E402
     TrainConfig,
     Trainer,
+    hardware_description,
     last_validation_at,
     learning_rate,
 )
@@ -139,6 +142,12 @@ def test_training_writes_checkpoints_logs_and_validation(trained_run):
     assert all(v.dtype == torch.float16 for v in weights["model"].values()
                if v.is_floating_point())
     assert weights["model_config"] == TINY.to_dict()
+    # The optimisation time is recorded per machine, and each call of train() logs a session.
+    assert set(weights["hardware_seconds"]) == {hardware_description(trainer.device)}
+    assert sum(weights["hardware_seconds"].values()) == pytest.approx(weights["wall_seconds"])
+    sessions = [json.loads(line) for line in lines if '"session"' in line]
+    assert len(sessions) == 1 and sessions[0]["step"] == 0
+    assert sessions[0]["hardware"] == hardware_description(trainer.device)
 
 
 @pytest.mark.parametrize("name", ["checkpoint.pt", "weights.pt"])
@@ -154,6 +163,9 @@ def test_resume_continues_the_run(trained_run, tmp_path, name):
         assert resumed.optimizer.state_dict()["state"]
     resumed.train(progress=False)
     assert resumed.patches_seen == 96 and resumed.step == 12
+    # Both sessions' time is on this machine's account (the sum of the two runs' steps).
+    assert sum(resumed.hardware_seconds.values()) == pytest.approx(resumed.wall_seconds)
+    assert resumed.wall_seconds > trainer.wall_seconds
 
 
 def test_export_parity_and_engine(trained_run, tmp_path):

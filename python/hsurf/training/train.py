@@ -9,7 +9,8 @@ fraction (2/9) of its total budget.
 
 Checkpoints (``torch.save`` dicts, format ``hsurf-checkpoint-1``):
 - ``checkpoint.pt``: model, optimizer, step, patches seen, RNG states, configs, history and
-  stages (each model configuration and schedule the run has had, with where it began);
+  stages (each model configuration and schedule the run has had, with where it began) and
+  the seconds of optimisation steps on each machine;
 - ``weights.pt``: the same without optimizer and RNG, weights in float16 (small, committable).
 Either resumes training; from ``weights.pt`` the optimizer starts afresh.
 
@@ -210,6 +211,9 @@ class Trainer:
         self.step = 0
         self.patches_seen = 0
         self.wall_seconds = 0.0
+        #: seconds of optimisation steps per machine (:func:`hardware_description`); a run
+        #: resumed from a checkpoint older than this record has less here than wall_seconds.
+        self.hardware_seconds: dict[str, float] = {}
         self.history: list[dict] = []
         #: the run's model configurations in order, each with the step and patch count at
         #: which it began (a run resumed with another patch size or head adds a stage).
@@ -237,6 +241,7 @@ class Trainer:
             "patches_seen": self.patches_seen,
             "wall_seconds": self.wall_seconds,
             "hardware": hardware_description(self.device),
+            "hardware_seconds": dict(self.hardware_seconds),
             "history": self.history,
             "stages": self.stages,
             "weights_only": weights_only,
@@ -273,6 +278,8 @@ class Trainer:
         self.step = int(state["step"])
         self.patches_seen = int(state["patches_seen"])
         self.wall_seconds = float(state.get("wall_seconds", 0.0))
+        self.hardware_seconds = {k: float(v)
+                                 for k, v in (state.get("hardware_seconds") or {}).items()}
         self.history = list(state.get("history", []))
         self.stages = checkpoint_stages(state)
         last = self.stages[-1]
@@ -370,6 +377,10 @@ class Trainer:
         metrics: dict = {}
         self.model.train()
         running = []
+        hardware = hardware_description(self.device)
+        self.log({"kind": "session", "step": self.step, "patches_seen": self.patches_seen,
+                  "hardware": hardware, "bf16": cfg.bf16, "resumed_from": self.resumed_from,
+                  "wall_seconds": round(self.wall_seconds, 1)})
         try:
             while self.patches_seen < cfg.total_patches:
                 if deadline is not None and time.monotonic() >= deadline:
@@ -395,7 +406,9 @@ class Trainer:
                 self.step += 1
                 self.update_average()
                 self.patches_seen += len(patches)
-                self.wall_seconds += time.monotonic() - t0
+                elapsed = time.monotonic() - t0
+                self.wall_seconds += elapsed
+                self.hardware_seconds[hardware] = self.hardware_seconds.get(hardware, 0.0) + elapsed
                 running.append(loss_value)
                 if bar is not None:
                     bar.update(len(patches))
