@@ -201,6 +201,26 @@ def wall_time_text(state: dict) -> str:
     return f"{total / 3600:.2f} h: " + "; ".join(parts)
 
 
+def data_text(state: dict) -> str:
+    """The training data of the run in words, from its recorded description and data config."""
+    described = state.get("data_description") or {}
+    corruption = described.get("corruption") or {}
+    config = state.get("data_config") or {}
+    real = described.get("real_shapes") or []
+    parts = [f"synthetic shapes from {described.get('synthetic', 'the shape generator')}"]
+    if real:
+        parts[0] += (f" and the real shapes {', '.join(real)} (a share "
+                     f"{config.get('real_fraction', '?')} of the training clouds)")
+    if corruption.get("noise_levels"):
+        parts.append("Gaussian noise of " + ", ".join(
+            f"{100 * level:g}" for level in corruption["noise_levels"])
+            + " % of the bounding-box diagonal")
+    if corruption.get("density_weights"):
+        parts.append("density variants uniform / gradient / striped in shares "
+                     + " / ".join(f"{w:g}" for w in corruption["density_weights"]))
+    return "; ".join(parts) + "."
+
+
 def card_text(meta: dict, state: dict, results: dict) -> str:
     model = results["rmse"]["hsurf"]
     fewest, most = results["points_per_cloud"]
@@ -287,7 +307,7 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
 {speed['threads']} threads, {precision} as the run trains): {speed_text}.
 
 ## Training
-- Data: {json.dumps(state.get('data_description'))}
+- Data: {data_text(state)}
 - Held out (never trained on): the validation split of `hsurf.training.dataset.validation_clouds`
   (seed {state['data_config']['val_seed']}: {state['data_config']['val_synthetic_shapes']} synthetic
   shapes plus {', '.join(state['data_config']['val_pcpnet'])}, each under every variant).

@@ -45,7 +45,10 @@ def _inputs(weights: str, hardware_seconds: dict | None):
             "hsurf.training": json.dumps({"weights": weights,
                                           "average": {"ema_decay": 0.999, "since_step": 7}})}
     state = {"train_config": TrainConfig().to_dict(), "data_config": DataConfig().to_dict(),
-             "model_config": {"patch_size": 64, "point_head": 1}, "data_description": {},
+             "model_config": {"patch_size": 64, "point_head": 1},
+             "data_description": {"real_shapes": ["cube100k"], "synthetic": "a generator",
+                                  "corruption": {"noise_levels": [0.0, 0.012],
+                                                 "density_weights": [0.5, 0.5, 0.0]}},
              "step": 100, "patches_seen": 3200, "wall_seconds": 7200.0,
              "hardware": "CPU B, 2 threads",
              "history": [_record(1600, 0.0), _record(3200, 0.25)]}
@@ -64,6 +67,8 @@ def test_card_reports_the_validation_of_the_shipped_weights(card_module):
     assert f"| seed normal | {row} | {mean:.2f} |" in text
     assert "| PCA axis of the patch (reference) | 20.00 |" in text
     # Time per machine, and what the checkpoint could not attribute.
+    assert ("synthetic shapes from a generator and the real shapes cube100k (a share 0.25 "
+            "of the training clouds); Gaussian noise of 0, 1.2 % of the bounding-box") in text
     assert "2.00 h: 1.50 h on CPU A, 2 threads; 0.50 h before the run recorded" in text
 
 
