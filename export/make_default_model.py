@@ -31,6 +31,7 @@ from hsurf.training.export import export_checkpoint
 from hsurf.training.train import (
     TrainConfig,
     checkpoint_stages,
+    cpu_model_name,
     last_validation_at,
     learning_rate,
     load_checkpoint,
@@ -96,6 +97,7 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
     return {"rmse": _mean_per_variant(at_queries),
             "rmse_every_point": _mean_per_variant(every_point),
             "seconds": time.perf_counter() - start, "threads": threads,
+            "machine": cpu_model_name(),
             "points_per_second": speed, "fast_settings": [list(c) for c in settings],
             "smoothing_fit": engine.fast_smoothing_fit,
             "queries_per_shape_and_variant": data_config.val_queries,
@@ -287,6 +289,7 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     speed_text = ", ".join(f"patch {p}: {speed['rates'][p]:.1f} patches/s"
                            for p in sorted(speed["rates"], key=int))
     rates = "; ".join(f"{m}: {r:.0f} points/s" for m, r in results["points_per_second"].items())
+    machine = f" of {results['machine']}" if results.get("machine") else ""
     fast_note = ""
     for coverage, smoothing in results.get("fast_settings", ()):
         diff = results["rmse"][fast_row(coverage, smoothing)]["average"] - model["average"]
@@ -344,7 +347,7 @@ points/s) with fast mode and PCA at the same points:
 
 {_verdicts(results['rmse'])}
 
-Speed in this measurement ({results['threads']} thread(s)): {rates}.
+Speed in this measurement ({results['threads']} thread(s){machine}): {rates}.
 {fast_note}
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode

@@ -60,7 +60,7 @@ def _inputs(weights: str, hardware_seconds: dict | None):
 
 def test_card_reports_the_validation_of_the_shipped_weights(card_module):
     meta, state, results = _inputs("average", {"CPU A, 2 threads": 5400.0})
-    text = card_module.card_text(meta, state, results)
+    text = card_module.card_text(meta, state, {**results, "machine": "CPU Z"})
     mean = 5.25 + np.mean(range(len(VARIANTS)))  # the last record's weight-average figures
     assert "the weight average" in text
     row = " | ".join(f"{5.25 + i:.2f}" for i in range(len(VARIANTS)))
@@ -69,6 +69,7 @@ def test_card_reports_the_validation_of_the_shipped_weights(card_module):
     # Time per machine, and what the checkpoint could not attribute.
     assert ("synthetic shapes from a generator and the real shapes cube100k (a share 0.25 "
             "of the training clouds); Gaussian noise of 0, 1.2 % of the bounding-box") in text
+    assert f"Speed in this measurement ({results['threads']} thread(s) of CPU Z)" in text
     assert "2.00 h: 1.50 h on CPU A, 2 threads; 0.50 h before the run recorded" in text
 
 

@@ -117,18 +117,21 @@ def learning_rate(config: TrainConfig, patches_seen: int) -> float:
     return config.lr * config.lr_decay ** (patches_seen // config.decay_every_patches)
 
 
-def hardware_description(device: torch.device) -> str:
-    if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (CUDA)"
-    model = platform.machine()
+def cpu_model_name() -> str:
+    """The CPU's model name from /proc/cpuinfo, else the architecture (e.g. "x86_64")."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{model}, {torch.get_num_threads()} threads"
+    return platform.machine()
+
+
+def hardware_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA)"
+    return f"{cpu_model_name()}, {torch.get_num_threads()} threads"
 
 
 @torch.no_grad()
