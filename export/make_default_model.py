@@ -260,9 +260,9 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
             rec = last_validation_at(state, size)
             if rec:
                 pre = prefix if prefix + "clean" in rec else ""
-                kind = "weight average" if pre else "last step"
+                used = "weight average" if pre else "last step"
                 mean = float(np.mean([rec[pre + v] for v in VARIANTS]))
-                stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches ({kind}): "
+                stage_val += (f"  - patch {size}, at {rec['patches_seen']:,} patches ({used}): "
                               f"{mean:.2f}, {rec[pre + 'clean']:.2f}, "
                               f"{rec[pre + 'noise_1.2%']:.2f}\n")
         why = (f"training began at patch {sizes[0]}: for the same CPU time a smaller patch sees "
