@@ -466,6 +466,7 @@ def test_bad_engine_options(fast_bytes, kwargs):
 @pytest.mark.parametrize(("name", "value"), [
     ("fast_coverage", 0), ("fast_coverage", 2.0), ("fast_reach", 0.0), ("fast_reach", "1"),
     ("fast_smoothing", -1), ("fast_smoothing", 1025), ("fast_smoothing", True),
+    ("fast_smoothing_min", -1), ("fast_smoothing_min", 1025), ("fast_smoothing_min", 2.5),
 ])
 def test_fast_options_set_later_are_checked_too(fast_bytes, name, value):
     engine = hsurf.Engine(fast_bytes, mode="fast")

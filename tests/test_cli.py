@@ -12,6 +12,7 @@ import hsurf
 from hsurf import cli
 
 from conftest import noisy_sphere, shared_data
+from reference import angle_deg
 
 P = 16
 
@@ -89,6 +90,27 @@ def test_fast_smoothing_is_passed_to_the_engine(tmp_path, sphere, capsys):
                "--fast-smoothing", 5000) == 2
     assert "fast_smoothing must be an integer in [0, 1024]" in error_line(capsys)
     assert not (tmp_path / "x.npy").exists()
+
+
+def test_fast_smoothing_min_is_passed_to_the_engine(tmp_path, sphere, capsys):
+    from hsurf.testing import constant_normal_model
+
+    path, points, _ = sphere
+    model = tmp_path / "points.onnx"
+    model.write_bytes(constant_normal_model(32, point_normals=8))
+    out = tmp_path / "adaptive.npy"
+    assert run("normals", path, "-o", out, "--model", model, "--quiet", "--fast",
+               "--fast-smoothing", 48, "--fast-smoothing-min", 8, "--orient", "none") == 0
+    want = hsurf.Engine(model, mode="fast", fast_smoothing=48,
+                        fast_smoothing_min=8).estimate(np.load(out)[:, :3])
+    np.testing.assert_allclose(np.load(out)[:, 3:], want, atol=1e-6)
+    fixed = hsurf.Engine(model, mode="fast", fast_smoothing=48).estimate(np.load(out)[:, :3])
+    assert angle_deg(fixed, want).max() > 0.01  # the option made a difference
+    with pytest.raises(SystemExit) as exit_info:
+        run("normals", path, "-o", tmp_path / "x.npy", "--model", model,
+            "--fast-smoothing-min", -2)
+    assert exit_info.value.code == 2
+    assert "--fast-smoothing-min: expected a non-negative integer" in capsys.readouterr().err
 
 
 def test_fast_coverage_is_passed_to_the_engine(tmp_path, sphere, capsys):

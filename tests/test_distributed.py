@@ -393,6 +393,32 @@ def test_fast_smoothing_reaches_the_workers_and_the_run_records(data, tmp_path):
         process_tiles(src, tmp_path / "bad", model=head, workers=1, fast_smoothing=-3)
 
 
+def test_fast_smoothing_min_reaches_the_workers_and_the_run_records(data, tmp_path):
+    """The adaptive smoothing's k_min gives its own normals, is recorded, and a rerun with
+    another k_min into the same folder recomputes."""
+    import json
+
+    import laspy
+
+    from hsurf.testing import constant_normal_model
+
+    src = shared_data("las", "simple.las")
+    head = tmp_path / "head.onnx"
+    head.write_bytes(constant_normal_model(P, point_normals=16))
+    out = tmp_path / "out"
+    normals = {}
+    for k_min in (0, 4):
+        summary = process_tiles(src, out, model=head, workers=1, memory_budget_mb=BUDGET,
+                                mode="fast", fast_smoothing=32, fast_smoothing_min=k_min)
+        assert summary.ok and [r.input.name for r in summary.done] == [src.name]
+        record = json.loads((out / WORK_FOLDER / "done" / f"{src.name}.json").read_text())
+        assert record["fast_smoothing_min"] == k_min
+        normals[k_min] = normals_of(laspy.read(out / src.name))
+    assert angle_deg(normals[0], normals[4]).max() > 0.01
+    with pytest.raises(hsurf.InputError, match="fast_smoothing_min"):
+        process_tiles(src, tmp_path / "bad", model=head, workers=1, fast_smoothing_min=-1)
+
+
 def test_outputs_made_before_the_smoothing_fit_was_recorded_are_recomputed(data, tmp_path):
     """The run records name the smoothing fit; a record without it (written before the linear
     fit became the default) does not match, so its output is made again."""

@@ -287,12 +287,13 @@ PYBIND11_MODULE(_engine, m) {
           "smooth_normals",
           [](IndexedCloud& c, const py::array_t<float, py::array::c_style>& normals,
              const py::object& queries, int neighbors, float angle_scale, int threads,
-             const std::string& fit) {
+             const std::string& fit, int min_neighbors) {
             const int64_t n = c.cloud().size();
             if (normals.ndim() != 2 || normals.shape(0) != n || normals.shape(1) != 3)
               throw InputError("normals must have shape (" + std::to_string(n) + ", 3)");
             checked_threads(threads);
-            const SmoothingOptions options{neighbors, angle_scale, smoothing_fit(fit)};
+            const SmoothingOptions options{neighbors, angle_scale, smoothing_fit(fit),
+                                           min_neighbors};
             const std::optional<Queries> q = optional_queries(queries, n);
             const int64_t count = q ? q->size() : n;
             py::array_t<float> out({count, int64_t{3}});
@@ -306,7 +307,25 @@ PYBIND11_MODULE(_engine, m) {
             return out;
           },
           py::arg("normals"), py::arg("queries") = py::none(), py::arg("neighbors") = 64,
-          py::arg("angle_scale") = 0.1f, py::arg("threads") = 1, py::arg("fit") = "linear");
+          py::arg("angle_scale") = 0.1f, py::arg("threads") = 1, py::arg("fit") = "linear",
+          py::arg("min_neighbors") = 0)
+      .def(
+          "local_noise",
+          [](IndexedCloud& c, const py::object& queries, int threads) {
+            const int64_t n = c.cloud().size();
+            checked_threads(threads);
+            const std::optional<Queries> q = optional_queries(queries, n);
+            const int64_t count = q ? q->size() : n;
+            py::array_t<float> out(count);
+            const int64_t* pq = q ? q->data() : nullptr;
+            float* dst = out.mutable_data();
+            {
+              py::gil_scoped_release release;
+              local_noise(c.index(), pq, count, dst, threads);
+            }
+            return out;
+          },
+          py::arg("queries") = py::none(), py::arg("threads") = 1);
 
   py::class_<Model, std::shared_ptr<Model>>(m, "Model")
       .def_static(
@@ -373,7 +392,7 @@ PYBIND11_MODULE(_engine, m) {
           [](const Engine& engine, std::shared_ptr<IndexedCloud> cloud,
              const py::object& queries, std::optional<Progress> progress, int coverage,
              double reach_fraction, int smoothing, float smoothing_angle_scale,
-             const std::string& smoothing_fit_name) {
+             const std::string& smoothing_fit_name, int smoothing_min) {
             IndexedCloud& c = checked_cloud(cloud);
             const int m = engine.model().point_normals();
             if (m > 0 && (coverage < 1 || coverage > m))
@@ -385,6 +404,7 @@ PYBIND11_MODULE(_engine, m) {
             fast.smoothing = smoothing;
             fast.smoothing_angle_scale = smoothing_angle_scale;
             fast.smoothing_fit = smoothing_fit(smoothing_fit_name);
+            fast.smoothing_min = smoothing_min;
             return estimate_normals(
                 c, queries, progress,
                 [&](const KnnIndex& index, const int64_t* pq, int64_t count, float* dst,
@@ -394,5 +414,6 @@ PYBIND11_MODULE(_engine, m) {
           },
           py::arg("cloud"), py::arg("queries") = py::none(), py::arg("progress") = py::none(),
           py::arg("coverage") = 1, py::arg("reach_fraction") = 1.0, py::arg("smoothing") = 0,
-          py::arg("smoothing_angle_scale") = 0.1f, py::arg("smoothing_fit") = "linear");
+          py::arg("smoothing_angle_scale") = 0.1f, py::arg("smoothing_fit") = "linear",
+          py::arg("smoothing_min") = 0);
 }

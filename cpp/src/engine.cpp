@@ -90,6 +90,7 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
   const int64_t n = index.cloud().size();
   const int64_t total = queries ? count : n;
   if (fast.smoothing < 0) throw InputError("fast mode: smoothing must be >= 0");
+  if (fast.smoothing_min < 0) throw InputError("fast mode: smoothing_min must be >= 0");
   if (!(fast.smoothing_angle_scale > 0.0f) || !std::isfinite(fast.smoothing_angle_scale))
     throw InputError("fast mode: smoothing_angle_scale must be a positive number");
   // Without smoothing, or where merge_fast() returns at once or throws.
@@ -126,7 +127,9 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
   }
   control.check();
   smooth_normals(index, merged.data(), queries, count,
-                 SmoothingOptions{k, fast.smoothing_angle_scale, fast.smoothing_fit}, normals,
+                 SmoothingOptions{k, fast.smoothing_angle_scale, fast.smoothing_fit,
+                                  fast.smoothing_min},
+                 normals,
                  options_.threads, &control);
 }
 

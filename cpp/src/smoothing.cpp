@@ -2,6 +2,7 @@
 
 #include <Eigen/Core>
 #include <Eigen/Dense>
+#include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -74,6 +75,73 @@ Eigen::Vector3f linear_fit(const float* points, const float* normals, int64_t q,
 
 }  // namespace
 
+float local_noise(const float* points, const uint32_t* nbr, const float* d2, int count) {
+  if (count < 7) return 0.0f;
+  double spacing = 0.0;
+  for (int j = 1; j < count; ++j) spacing += std::sqrt(double(d2[j]));
+  spacing /= count - 1;
+  if (!(spacing > 0.0)) return 0.0f;
+  // Offsets from the centroid in units of the spacing, so that the fit is scale-free.
+  Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
+  for (int j = 0; j < count; ++j)
+    centroid += Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3).cast<double>();
+  centroid /= count;
+  Eigen::Matrix3Xd offsets(3, count);
+  for (int j = 0; j < count; ++j)
+    offsets.col(j) =
+        (Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3).cast<double>() -
+         centroid) / spacing;
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> frame(offsets * offsets.transpose());
+  const Eigen::Matrix3d axes = frame.eigenvectors();  // ascending: column 0 is the normal
+  Eigen::Matrix<double, 6, 6> normal = Eigen::Matrix<double, 6, 6>::Zero();
+  Eigen::Matrix<double, 6, 1> rhs = Eigen::Matrix<double, 6, 1>::Zero();
+  Eigen::VectorXd height(count);
+  Eigen::Matrix<double, 6, Eigen::Dynamic> terms(6, count);
+  for (int j = 0; j < count; ++j) {
+    const Eigen::Vector3d local = axes.transpose() * offsets.col(j);
+    const double u = local[2], v = local[1];
+    terms.col(j) << u * u, u * v, v * v, u, v, 1.0;
+    height[j] = local[0];
+  }
+  normal.noalias() = terms * terms.transpose();
+  rhs.noalias() = terms * height;
+  // A tiny ridge keeps the system solvable when the points lie on a line (a LiDAR ring).
+  normal.diagonal().array() += 1e-9 * normal.trace();
+  const Eigen::Matrix<double, 6, 1> coef = normal.ldlt().solve(rhs);
+  if (!coef.allFinite()) return 0.0f;
+  const double residual = (height.transpose() - coef.transpose() * terms).squaredNorm() / count;
+  return static_cast<float>(std::sqrt(residual));
+}
+
+int adaptive_neighbors(float noise, int min_neighbors, int neighbors) {
+  if (min_neighbors <= 1 || min_neighbors >= neighbors) return neighbors;
+  const float t = std::clamp((noise - kNoiseLow) / (kNoiseHigh - kNoiseLow), 0.0f, 1.0f);
+  const double k = min_neighbors * std::pow(double(neighbors) / min_neighbors, double(t));
+  return std::clamp(static_cast<int>(std::lround(k)), min_neighbors, neighbors);
+}
+
+void local_noise(const KnnIndex& index, const int64_t* targets, int64_t count, float* out,
+                 int threads, const RunControl* control) {
+  const int64_t n = index.cloud().size();
+  const int64_t total = targets ? count : n;
+  const int k = static_cast<int>(std::min<int64_t>(kNoiseNeighbors, n));
+  if (total == 0 || k < 1) return;
+  const float* points = index.cloud().local();
+  constexpr int64_t kChunk = 4096;
+  parallel_for((total + kChunk - 1) / kChunk, threads, [&](int64_t first, int64_t last) {
+    std::vector<uint32_t> nbr(static_cast<size_t>(k));
+    std::vector<float> d2(nbr.size());
+    for (int64_t c = first; c < last; ++c) {
+      if (control) control->check();
+      const int64_t end = std::min(total, (c + 1) * kChunk);
+      for (int64_t r = c * kChunk; r < end; ++r) {
+        index.query_one(targets ? targets[r] : r, k, nbr.data(), d2.data());
+        out[r] = local_noise(points, nbr.data(), d2.data(), k);
+      }
+    }
+  });
+}
+
 void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* targets,
                     int64_t count, const SmoothingOptions& options, float* out, int threads,
                     const RunControl* control) {
@@ -82,7 +150,9 @@ void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* 
   if (!(options.angle_scale > 0.0f) || !std::isfinite(options.angle_scale))
     throw InputError("smoothing: angle_scale must be a positive number");
   if (options.neighbors < 0) throw InputError("smoothing: neighbors must be >= 0");
+  if (options.min_neighbors < 0) throw InputError("smoothing: min_neighbors must be >= 0");
   const int k = static_cast<int>(std::min<int64_t>(options.neighbors, n));
+  const bool adaptive = options.min_neighbors > 1 && options.min_neighbors < k;
   const float nan = std::numeric_limits<float>::quiet_NaN();
   const float inv_scale = 1.0f / options.angle_scale;
   const float* points = index.cloud().local();
@@ -107,11 +177,16 @@ void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* 
           continue;
         }
         index.query_one(q, k, nbr.data(), d2.data());
+        const int used =
+            adaptive ? adaptive_neighbors(local_noise(points, nbr.data(), d2.data(),
+                                                      std::min(k, kNoiseNeighbors)),
+                                          options.min_neighbors, k)
+                     : k;
         const Eigen::Vector3f sum = options.fit == SmoothingFit::Linear
                                         ? linear_fit(points, normals, q, nbr.data(), d2.data(),
-                                                     k, inv_scale)
-                                        : weighted_mean(normals, own, nbr.data(), d2.data(), k,
-                                                        inv_scale);
+                                                     used, inv_scale)
+                                        : weighted_mean(normals, own, nbr.data(), d2.data(),
+                                                        used, inv_scale);
         const float len = sum.norm();
         if (len > 1e-20f && std::isfinite(len)) {
           dst[0] = sum[0] / len, dst[1] = sum[1] / len, dst[2] = sum[2] / len;

@@ -1,5 +1,6 @@
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <random>
@@ -114,4 +115,47 @@ TEST_CASE("smoothing skips unknown normals and leaves k = 1 unchanged") {
   CHECK_THROWS_AS(hsurf::smooth_normals(index, f.noisy.data(), nullptr, cloud.size(),
                                         {16, 0.0f}, out.data(), 1),
                   hsurf::InputError);
+}
+
+TEST_CASE("adaptive k runs from min_neighbors on a smooth surface to neighbors at high noise") {
+  using hsurf::adaptive_neighbors;
+  CHECK(adaptive_neighbors(0.0f, 16, 128) == 16);
+  CHECK(adaptive_neighbors(hsurf::kNoiseLow, 16, 128) == 16);
+  CHECK(adaptive_neighbors(hsurf::kNoiseHigh, 16, 128) == 128);
+  CHECK(adaptive_neighbors(5.0f, 16, 128) == 128);
+  // Log-linear in between: half way is the geometric mean.
+  CHECK(adaptive_neighbors(0.5f * (hsurf::kNoiseLow + hsurf::kNoiseHigh), 16, 128) == 45);
+  int previous = 0;
+  for (float s = 0.0f; s < 0.2f; s += 0.005f) {
+    const int k = adaptive_neighbors(s, 16, 128);
+    CHECK(k >= previous);
+    previous = k;
+  }
+  // Without a smaller k_min the k is fixed.
+  CHECK(adaptive_neighbors(0.0f, 0, 128) == 128);
+  CHECK(adaptive_neighbors(0.0f, 128, 128) == 128);
+}
+
+TEST_CASE("local noise is zero on a quadric and grows with noise") {
+  for (double noise : {0.0, 0.02, 0.2}) {
+    std::mt19937 gen(3);
+    std::uniform_real_distribution<double> u(-1.0, 1.0);
+    std::normal_distribution<double> g(0.0, noise);
+    std::vector<double> xyz;
+    for (int i = 0; i < 4000; ++i) {
+      const double x = u(gen), y = u(gen);
+      xyz.insert(xyz.end(), {x, y, 0.4 * x * x - 0.3 * x * y + 0.1 * y + g(gen)});
+    }
+    const hsurf::Cloud cloud = hsurf_test::make_cloud(xyz);
+    const hsurf::KnnIndex index(cloud, 1);
+    std::vector<float> s(cloud.size());
+    hsurf::local_noise(index, nullptr, cloud.size(), s.data(), 1);
+    std::vector<float> sorted(s);
+    std::nth_element(sorted.begin(), sorted.begin() + sorted.size() / 2, sorted.end());
+    const float median = sorted[sorted.size() / 2];
+    // Spacing about 0.02: noise 0 -> ~0, 0.02 (one spacing) -> well above kNoiseHigh.
+    if (noise == 0.0) CHECK(median < 1e-3f);
+    if (noise == 0.02) CHECK(median > hsurf::kNoiseHigh);
+    if (noise == 0.2) CHECK(median > 0.3f);
+  }
 }

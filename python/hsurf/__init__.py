@@ -15,7 +15,7 @@ from .errors import (
 from .io import read, write
 from .orient import orient_normals
 from .pca import pca_normals
-from .smoothing import smooth_normals
+from .smoothing import local_noise, smooth_normals
 
 __version__ = "0.1.0"
 
@@ -31,6 +31,7 @@ __all__ = [
     "RuntimeNotAvailable",
     "estimate_normals",
     "extract_patches",
+    "local_noise",
     "orient_normals",
     "pca_normals",
     "read",

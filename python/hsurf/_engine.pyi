@@ -35,6 +35,12 @@ class Cloud:
         angle_scale: float = 0.1,
         threads: int = 1,
         fit: str = "linear",
+        min_neighbors: int = 0,
+    ) -> npt.NDArray[np.float32]: ...
+    def local_noise(
+        self,
+        queries: npt.NDArray[np.int64] | None = None,
+        threads: int = 1,
     ) -> npt.NDArray[np.float32]: ...
 
 class Model:
@@ -78,4 +84,5 @@ class Engine:
         smoothing: int = 0,
         smoothing_angle_scale: float = 0.1,
         smoothing_fit: str = "linear",
+        smoothing_min: int = 0,
     ) -> npt.NDArray[np.float32]: ...

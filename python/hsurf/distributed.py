@@ -67,7 +67,12 @@ import numpy as np
 
 from . import scene
 from ._validation import as_viewpoint, check_mode
-from .engine import DEFAULT_FAST_SMOOTHING, DEFAULT_FAST_SMOOTHING_FIT, Engine
+from .engine import (
+    DEFAULT_FAST_SMOOTHING,
+    DEFAULT_FAST_SMOOTHING_FIT,
+    DEFAULT_FAST_SMOOTHING_MIN,
+    Engine,
+)
 from .errors import InputError, ModelError, PointCloudFileError
 from .io.atomic import atomic_output
 
@@ -199,6 +204,7 @@ def process_tiles(
     fast_coverage: int | None = None,
     scratch_dir: str | os.PathLike[str] | None = None,
     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
+    fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
 ) -> Summary:
     """Normals of LAS/LAZ tiles: ``OUTPUT_DIR/<input name>`` per input, every dimension kept
     and float32 ``NormalX/Y/Z`` added (as :func:`hsurf.scene.process_las` writes them).
@@ -231,6 +237,8 @@ def process_tiles(
             its default).
         fast_smoothing: in fast mode, neighbours of the normals' smoothing (see
             :class:`Engine`; 0: none).
+        fast_smoothing_min: in fast mode, the smallest k of the adaptive smoothing (see
+            :class:`Engine`; 0: a fixed k).
     Returns:
         A :class:`Summary`; failures are listed there, not raised.
     Raises:
@@ -251,7 +259,7 @@ def process_tiles(
     for sub in ("done", "parts"):
         (work / sub).mkdir(parents=True, exist_ok=True)
     model_ref, mode, fast_coverage = _model_reference(model, work, mode, fast_coverage,
-                                                      fast_smoothing)
+                                                      fast_smoothing, fast_smoothing_min)
     options["mode"] = mode
 
     files, failed = _build_index(paths)
@@ -265,7 +273,8 @@ def process_tiles(
         "model": model_ref,
         "engine": {"threads": int(threads_per_worker),
                    "memory_budget_mb": float(memory_budget_mb) / 4, "mode": mode,
-                   "fast_coverage": int(fast_coverage), "fast_smoothing": int(fast_smoothing)},
+                   "fast_coverage": int(fast_coverage), "fast_smoothing": int(fast_smoothing),
+                   "fast_smoothing_min": int(fast_smoothing_min)},
         "memory_budget_mb": float(memory_budget_mb),
         "options": options,
         "independent": bool(independent),
@@ -335,6 +344,7 @@ def _check_names(paths: list[Path], out: Path) -> None:
 def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
                      mode: str, fast_coverage: int | None = None,
                      fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
+                     fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
                      ) -> tuple[dict[str, Any], str, int]:
     """``{"path": str | None, "sha256": hex}``, the mode `mode` resolves to for this model
     ("auto" becomes "fast" or "per-point") and the fast coverage (None: the Engine's default
@@ -351,7 +361,8 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
             raise ModelError(f"{source}: cannot read the model: {exc}") from exc
     # A bad model (or mode, coverage or smoothing) fails here, once.
     engine = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
-                    fast_coverage=fast_coverage, fast_smoothing=fast_smoothing)
+                    fast_coverage=fast_coverage, fast_smoothing=fast_smoothing,
+                    fast_smoothing_min=fast_smoothing_min)
     digest = hashlib.sha256(data).hexdigest()
     if model is None:
         path = None  # each worker's own shipped model, checked against the hash
@@ -436,6 +447,7 @@ def _fingerprint(context: dict[str, Any], f: dict[str, Any],
             "fast_coverage": context["engine"].get("fast_coverage", 2),
             "fast_smoothing": context["engine"].get("fast_smoothing", 0),
             "fast_smoothing_fit": DEFAULT_FAST_SMOOTHING_FIT,  # the workers' Engine default
+            "fast_smoothing_min": context["engine"].get("fast_smoothing_min", 0),
             "independent": context["independent"], "cells": cells}
 
 
@@ -822,8 +834,9 @@ def _engine(context: dict[str, Any]) -> tuple[Engine, int]:
     model, options = context["model"], context["engine"]
     coverage = int(options.get("fast_coverage", 2))
     smoothing = int(options.get("fast_smoothing", 0))
+    smoothing_min = int(options.get("fast_smoothing_min", 0))
     key = (model["sha256"], options["threads"], options["memory_budget_mb"], options["mode"],
-           coverage, smoothing)
+           coverage, smoothing, smoothing_min)
     with _LOCK:
         if key not in _ENGINES:
             path = Path(model["path"]) if model["path"] else default_model_path()
@@ -839,7 +852,8 @@ def _engine(context: dict[str, Any]) -> tuple[Engine, int]:
             _ENGINES[key] = Engine(data, threads=options["threads"],
                                    memory_budget_mb=options["memory_budget_mb"],
                                    mode=options["mode"], fast_coverage=coverage,
-                                   fast_smoothing=smoothing)
+                                   fast_smoothing=smoothing,
+                                   fast_smoothing_min=smoothing_min)
             _LOADS[key] = _LOADS.get(key, 0) + 1
         return _ENGINES[key], _LOADS[key]
 

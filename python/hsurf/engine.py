@@ -28,6 +28,9 @@ DEFAULT_FAST_SMOOTHING = 128
 #: Largest fast_smoothing accepted.
 MAX_FAST_SMOOTHING = 1024
 
+#: Default smallest k of fast mode's adaptive smoothing (see :class:`Engine`); 0: a fixed k.
+DEFAULT_FAST_SMOOTHING_MIN = 0
+
 #: Angle scale of fast mode's smoothing, in units of 1 - |cos| (cpp/include/hsurf/smoothing.hpp).
 SMOOTHING_ANGLE_SCALE = 0.1
 
@@ -76,6 +79,12 @@ class Engine:
             linear fit of the neighbours' normals in the point's tangent plane, which stays
             unbiased on a curved surface where the neighbours lie mostly on one side (density
             changes, borders); "constant": their weighted mean.
+        fast_smoothing_min: 0 (default): every point is smoothed over `fast_smoothing`
+            neighbours. k_min > 1: each point's k is chosen between k_min and
+            `fast_smoothing` from its local noise (:func:`hsurf.local_noise`): k_min where the
+            points lie on a smooth surface, so fine detail is kept, `fast_smoothing` where
+            they scatter, so noise is averaged out (cpp/include/hsurf/smoothing.hpp). A value
+            >= `fast_smoothing` keeps k fixed.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
@@ -98,6 +107,7 @@ class Engine:
         fast_reach: float = 1.0,
         fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
         fast_smoothing_fit: str = DEFAULT_FAST_SMOOTHING_FIT,
+        fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
@@ -105,6 +115,7 @@ class Engine:
         self.fast_reach = fast_reach
         self.fast_smoothing = fast_smoothing
         self.fast_smoothing_fit = fast_smoothing_fit
+        self.fast_smoothing_min = fast_smoothing_min
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
@@ -177,6 +188,19 @@ class Engine:
             raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
                              f"not {value!r}")
         self._fast_smoothing = int(value)
+
+    @property
+    def fast_smoothing_min(self) -> int:
+        """Smallest k of fast mode's adaptive smoothing (0: fixed k); settable, 0 to
+        MAX_FAST_SMOOTHING."""
+        return self._fast_smoothing_min
+
+    @fast_smoothing_min.setter
+    def fast_smoothing_min(self, value: int) -> None:
+        if not is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
+            raise InputError(f"fast_smoothing_min must be an integer in [0, "
+                             f"{MAX_FAST_SMOOTHING}], not {value!r}")
+        self._fast_smoothing_min = int(value)
 
     @property
     def fast_smoothing_fit(self) -> str:
@@ -292,7 +316,8 @@ class Engine:
                                              reach_fraction=self.fast_reach,
                                              smoothing=self.fast_smoothing,
                                              smoothing_angle_scale=SMOOTHING_ANGLE_SCALE,
-                                             smoothing_fit=self.fast_smoothing_fit)
+                                             smoothing_fit=self.fast_smoothing_fit,
+                                             smoothing_min=self.fast_smoothing_min)
         return normals if inverse is None else normals[inverse]
 
     def run_patches(self, patches: np.ndarray) -> np.ndarray:
@@ -316,14 +341,16 @@ def estimate_normals(
     mode: str = "auto",
     fast_coverage: int | None = None,
     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
+    fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
 ) -> np.ndarray:
     """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`.
 
-    `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode`, `fast_coverage` and
-    `fast_smoothing` are as in :class:`Engine`.
+    `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode`, `fast_coverage`,
+    `fast_smoothing` and `fast_smoothing_min` are as in :class:`Engine`.
     """
     return Engine(model=model, threads=threads, mode=mode, fast_coverage=fast_coverage,
-                  fast_smoothing=fast_smoothing).estimate(points, indices)
+                  fast_smoothing=fast_smoothing,
+                  fast_smoothing_min=fast_smoothing_min).estimate(points, indices)
 
 
 def runtime_info() -> dict[str, object]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_indices, is_real
+from ._validation import as_indices, as_points, is_int, is_real
 from .cloud import Cloud, _check_count
 from .engine import (
     DEFAULT_FAST_SMOOTHING,
@@ -23,6 +23,7 @@ def smooth_normals(
     angle_scale: float = SMOOTHING_ANGLE_SCALE,
     threads: int | None = None,
     fit: str = DEFAULT_FAST_SMOOTHING_FIT,
+    min_k: int = 0,
 ) -> np.ndarray:
     """Each normal re-estimated from its k nearest points' normals, with weights.
 
@@ -44,11 +45,15 @@ def smooth_normals(
         threads: threads of the k-NN and the smoothing (default: all CPUs; a :class:`Cloud`
             brings its own).
         fit: "linear" or "constant".
+        min_k: 0 (default) or 1: every point uses k neighbours. 1 < min_k < k: each point's
+            own k, from min_k on a smooth surface to k where its :func:`local_noise` reaches
+            0.10 (log-linear in between from 0.03), as fast mode's `fast_smoothing_min`.
     Returns:
         (N, 3) or (B, 3) float32 unit normals.
     Raises:
         InputError: bad points, normals (shape, dtype, infinite values) or indices, k outside
-            [1, N], angle_scale not a positive number, or an unknown fit.
+            [1, N], min_k negative or not an integer, angle_scale not a positive number, or
+            an unknown fit.
     """
     cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
     n = len(cloud)
@@ -58,11 +63,46 @@ def smooth_normals(
     if not is_real(angle_scale) or not np.isfinite(angle_scale) or angle_scale <= 0:
         raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
     check_smoothing_fit(fit, "fit")
+    if not is_int(min_k) or min_k < 0:
+        raise InputError(f"min_k must be a non-negative integer, got {min_k!r}")
     if queries is not None and queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
                                         angle_scale=float(angle_scale), threads=cloud.threads,
-                                        fit=fit)
+                                        fit=fit, min_neighbors=int(min(min_k, 2**31 - 1)))
+
+
+def local_noise(points: object, indices: object = None, threads: int | None = None) -> np.ndarray:
+    """How far each point's neighbourhood scatters about a smooth surface.
+
+    For each point, its 32 nearest points (itself included; all points of a smaller cloud) are
+    fitted by least squares with a quadric height field over their PCA frame; the result is
+    the RMS residual divided by their mean distance to the point. Dimensionless: 0 on a plane
+    or a quadric, growing with noise relative to the point spacing (a cloud of 100,000 points
+    on a shape with 0.12 % of its bounding-box diagonal as Gaussian noise gives about 0.15,
+    with 0.6 % about 0.4). It drives the adaptive smoothing (`min_k` of
+    :func:`smooth_normals`, `fast_smoothing_min` of :class:`~hsurf.Engine`).
+
+    Args:
+        points: (N, 3) coordinates or a :class:`Cloud`.
+        indices: optional (B,) indices of the points to measure.
+        threads: threads (default: all CPUs; a :class:`Cloud` brings its own).
+    Returns:
+        (N,) or (B,) float32; 0 where fewer than 7 points are available or they coincide.
+        An empty cloud or empty `indices` give an empty array.
+    Raises:
+        InputError: bad points or indices.
+    """
+    if not isinstance(points, Cloud):
+        points = as_points(points)
+        if points.shape[0] == 0:
+            as_indices([] if indices is None else indices, 0)  # any index is out of range
+            return np.zeros(0, dtype=np.float32)
+    cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
+    queries = None if indices is None else as_indices(indices, len(cloud))
+    if queries is not None and queries.size == 0:
+        return np.zeros(0, dtype=np.float32)
+    return cloud._native.local_noise(queries, threads=cloud.threads)
 
 
 #: rows normalised per block in float64 (24 MiB of working copy each, whatever N is)

@@ -34,6 +34,7 @@ struct FastOptions {
   int smoothing = 0;             ///< neighbours of the bilateral smoothing; 0 or 1: none
   float smoothing_angle_scale = 0.1f;  ///< SmoothingOptions::angle_scale
   SmoothingFit smoothing_fit = SmoothingFit::Linear;  ///< SmoothingOptions::fit
+  int smoothing_min = 0;  ///< SmoothingOptions::min_neighbors (adaptive k); 0: fixed k
 };
 
 /// Seeds (cloud indices) covering `targets` (all points when null) under the rule above.

@@ -17,6 +17,13 @@
 // one side of q (a density change, a hole, the border of a scan), the mean of a curved surface's
 // normals is pulled towards that side; the linear fit removes that first-order bias. lambda
 // keeps the 3 x 3 system solvable when the neighbours lie on a line (a LiDAR ring).
+//
+// Adaptive k. With min_neighbors = k_min in (1, k), each point gets its own k' in [k_min, k]
+// from its local noise s (local_noise below): k' = k_min (k / k_min)^t rounded, with
+// t = clamp((s - kNoiseLow) / (kNoiseHigh - kNoiseLow), 0, 1), and is smoothed over its k'
+// nearest points (r that of the k'-th). Where the points lie on a smooth surface (s near 0)
+// the merged normals are already accurate and a wide smoothing would only blur fine detail;
+// where they scatter about it, the wide smoothing averages the noise out.
 #pragma once
 
 #include <cstdint>
@@ -33,7 +40,30 @@ struct SmoothingOptions {
   int neighbors = 64;        ///< k, the query included; 0 or 1 leaves normals unchanged
   float angle_scale = 0.1f;  ///< scale of the angle weight, in units of 1 - |cos|
   SmoothingFit fit = SmoothingFit::Linear;
+  int min_neighbors = 0;     ///< k_min of the adaptive k; 0 (or >= neighbors): fixed k
 };
+
+/// Neighbours (the point included) over which local_noise() fits its quadric.
+constexpr int kNoiseNeighbors = 32;
+/// Local noise at or below which the adaptive k is k_min, and at or above which it is k.
+constexpr float kNoiseLow = 0.03f;
+constexpr float kNoiseHigh = 0.10f;
+
+/// Local noise at a point from its `count` nearest points (indices `nbr`, squared distances
+/// `d2`, nearest first, the point itself first): the RMS residual of the least-squares quadric
+/// height field z = a u^2 + b u v + c v^2 + d u + e v + f over their PCA frame, divided by
+/// their mean distance to the point. Dimensionless; 0 for points on a plane or quadric, about
+/// 0.15 for Gaussian noise of 0.4 times the point spacing. 0 when count < 7 or the points
+/// coincide.
+float local_noise(const float* points, const uint32_t* nbr, const float* d2, int count);
+
+/// The adaptive k for local noise `noise` (see Adaptive k above).
+int adaptive_neighbors(float noise, int min_neighbors, int neighbors);
+
+/// Writes local_noise() of `targets` (all points when null) over their kNoiseNeighbors nearest
+/// points (fewer if the cloud is smaller) into `out` (count,).
+void local_noise(const KnnIndex& index, const int64_t* targets, int64_t count, float* out,
+                 int threads, const RunControl* control = nullptr);
 
 /// Writes (count, 3) smoothed unit normals for `targets` (all points in order when null).
 /// `normals` holds (n, 3) unit normals of every cloud point; a NaN row is unknown: it neither

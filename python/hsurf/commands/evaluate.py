@@ -12,7 +12,7 @@ HELP = "evaluate a model against PCA on a PCPNet-format folder and list files"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..engine import DEFAULT_FAST_SMOOTHING, MODES
+    from ..engine import DEFAULT_FAST_SMOOTHING, DEFAULT_FAST_SMOOTHING_MIN, MODES
 
     parser.add_argument("folder", type=Path, help="PCPNet-format folder (.xyz, .normals, .pidx)")
     parser.add_argument("--lists", nargs="+", required=True, metavar="LIST",
@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast-smoothing", type=int, default=DEFAULT_FAST_SMOOTHING,
                         metavar="K", help="fast mode's smoothing neighbours (see hsurf normals; "
                                           "0: none)")
+    parser.add_argument("--fast-smoothing-min", type=int, default=DEFAULT_FAST_SMOOTHING_MIN,
+                        metavar="K", help="fast mode's adaptive smoothing: smallest K (see "
+                                          "hsurf normals; 0: a fixed K)")
     parser.add_argument("--pca-k", nargs="+", type=int, default=[32, 64, 128], metavar="K",
                         help="PCA neighbourhood sizes shown beside the model (default: 32 64 128)")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON")
@@ -71,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
         return _fail("--plot and --heatmap need matplotlib: pip install 'hsurf[eval]'")
 
     engine = Engine(model=args.model, threads=args.threads, mode=args.mode,
-                    fast_smoothing=args.fast_smoothing)
+                    fast_smoothing=args.fast_smoothing,
+                    fast_smoothing_min=args.fast_smoothing_min)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     options = dict(engine=engine, pca_k=args.pca_k, max_queries=args.max_queries,
                    seed=args.seed, threads=args.threads)

@@ -68,6 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..engine import (
         DEFAULT_FAST_COVERAGE,
         DEFAULT_FAST_SMOOTHING,
+        DEFAULT_FAST_SMOOTHING_MIN,
         DEFAULT_MEMORY_BUDGET_MB,
         MODES,
     )
@@ -123,6 +124,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"fast mode: bilateral smoothing of the normals over each point's "
                              f"K nearest points, edges kept (default {DEFAULT_FAST_SMOOTHING}; "
                              "0: none)")
+    parser.add_argument("--fast-smoothing-min", type=_non_negative_int,
+                        default=DEFAULT_FAST_SMOOTHING_MIN, metavar="K",
+                        help="fast mode: adaptive smoothing, each point's K chosen between this "
+                             "and --fast-smoothing from its local noise: the smaller on smooth "
+                             f"surfaces, where it keeps fine detail (default "
+                             f"{DEFAULT_FAST_SMOOTHING_MIN}: a fixed K)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary")
     tiles = parser.add_argument_group(
@@ -245,7 +252,8 @@ def _engine(args: argparse.Namespace):
 
     engine = Engine(model=args.model, threads=args.threads, batch_size=args.batch_size,
                     memory_budget_mb=args.memory_budget / 4, fast_coverage=args.fast_coverage,
-                    fast_smoothing=args.fast_smoothing)
+                    fast_smoothing=args.fast_smoothing,
+                    fast_smoothing_min=args.fast_smoothing_min)
     engine.mode = _resolve_mode(args, engine.has_fast_mode)
     return engine
 
@@ -330,7 +338,8 @@ def _run_tiles(args: argparse.Namespace) -> int:
             workers=args.workers, threads_per_worker=args.threads or 1,
             memory_budget_mb=args.memory_budget, mode=mode, retries=args.retries,
             fast_coverage=args.fast_coverage, fast_smoothing=args.fast_smoothing,
-            progress=progress, orient=None if method == "none" else method,
+            fast_smoothing_min=args.fast_smoothing_min, progress=progress,
+            orient=None if method == "none" else method,
             viewpoint=args.viewpoint, split_points=args.split_points or DEFAULT_SPLIT_POINTS,
             independent=args.independent, scratch_dir=args.scratch,
         )
