@@ -45,9 +45,10 @@ def smooth_normals(
         threads: threads of the k-NN and the smoothing (default: all CPUs; a :class:`Cloud`
             brings its own).
         fit: "linear" or "constant".
-        min_k: 0 (default) or 1: every point uses k neighbours. 1 < min_k < k: each point's
-            own k, from min_k on a smooth surface to k where its :func:`local_noise` reaches
-            0.10 (log-linear in between from 0.03), as fast mode's `fast_smoothing_min`.
+        min_k: 0 (default), 1 or >= k: every point uses k neighbours. 1 < min_k < k: each
+            point's own k, from min_k on a smooth surface to k where its :func:`local_noise`
+            reaches 0.10 (log-linear in between from 0.03), as fast mode's
+            `fast_smoothing_min`.
     Returns:
         (N, 3) or (B, 3) float32 unit normals.
     Raises:

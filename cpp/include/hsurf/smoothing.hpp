@@ -20,8 +20,9 @@
 //
 // Adaptive k. With min_neighbors = k_min in (1, k), each point gets its own k' in [k_min, k]
 // from its local noise s (local_noise below): k' = k_min (k / k_min)^t rounded, with
-// t = clamp((s - kNoiseLow) / (kNoiseHigh - kNoiseLow), 0, 1), and is smoothed over its k'
-// nearest points (r that of the k'-th). Where the points lie on a smooth surface (s near 0)
+// t = clamp((s - kNoiseLow) / (kNoiseHigh - kNoiseLow), 0, 1), s measured over its
+// min(k, kNoiseNeighbors) nearest points, and is smoothed over its k' nearest points (r that
+// of the k'-th). Where the points lie on a smooth surface (s near 0)
 // the merged normals are already accurate and a wide smoothing would only blur fine detail;
 // where they scatter about it, the wide smoothing averages the noise out.
 #pragma once
@@ -52,9 +53,10 @@ constexpr float kNoiseHigh = 0.10f;
 /// Local noise at a point from its `count` nearest points (indices `nbr`, squared distances
 /// `d2`, nearest first, the point itself first): the RMS residual of the least-squares quadric
 /// height field z = a u^2 + b u v + c v^2 + d u + e v + f over their PCA frame, divided by
-/// their mean distance to the point. Dimensionless; 0 for points on a plane or quadric, about
-/// 0.15 for Gaussian noise of 0.4 times the point spacing. 0 when count < 7 or the points
-/// coincide.
+/// their mean distance to the point. Dimensionless; 0 for points on a plane or quadric. On
+/// 100k-point shapes about 0.15 at PCPNet's 0.12 % noise and 0.4 at 0.6 %; it levels off near
+/// 0.45 once the noise exceeds the spacing (the mean distance grows with it). 0 when
+/// count < 7 or the points coincide.
 float local_noise(const float* points, const uint32_t* nbr, const float* d2, int count);
 
 /// The adaptive k for local noise `noise` (see Adaptive k above).
