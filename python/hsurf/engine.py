@@ -52,6 +52,14 @@ def check_smoothing_fit(value: object, name: str) -> str:
 _MAX_BATCH = 2**31 - 1
 
 
+def _neighbour_count(value: object, name: str) -> int:
+    """`value` as an int if it is an integer in [0, MAX_FAST_SMOOTHING], else InputError."""
+    if not is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
+        raise InputError(f"{name} must be an integer in [0, {MAX_FAST_SMOOTHING}], not "
+                         f"{value!r}")
+    return int(value)
+
+
 class Engine:
     """Runs an hsurf model (ONNX, model contract version 1) over point clouds.
 
@@ -184,10 +192,7 @@ class Engine:
 
     @fast_smoothing.setter
     def fast_smoothing(self, value: int) -> None:
-        if not is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
-            raise InputError(f"fast_smoothing must be an integer in [0, {MAX_FAST_SMOOTHING}], "
-                             f"not {value!r}")
-        self._fast_smoothing = int(value)
+        self._fast_smoothing = _neighbour_count(value, "fast_smoothing")
 
     @property
     def fast_smoothing_min(self) -> int:
@@ -197,10 +202,7 @@ class Engine:
 
     @fast_smoothing_min.setter
     def fast_smoothing_min(self, value: int) -> None:
-        if not is_int(value) or not 0 <= value <= MAX_FAST_SMOOTHING:
-            raise InputError(f"fast_smoothing_min must be an integer in [0, "
-                             f"{MAX_FAST_SMOOTHING}], not {value!r}")
-        self._fast_smoothing_min = int(value)
+        self._fast_smoothing_min = _neighbour_count(value, "fast_smoothing_min")
 
     @property
     def fast_smoothing_fit(self) -> str:
