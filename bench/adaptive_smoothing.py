@@ -6,8 +6,8 @@ normals of every point once; the same merged normals are then smoothed with the 
 differ only in the smoothing. Clouds: the PCPNet-format shapes 151A_100k_0 and its noisy
 variant 151A_100k_0005 from ../shared/data (never trained on), `hsurf demo`'s synthetic LiDAR
 scan, and with `--tuning N` the first N clouds of the tuning split. Prints each cloud's RMSE
-against its exact normals (degrees, every point), its median local noise, and the smoothing's
-time as a ratio to the fixed k's in the same process. An accuracy bench first.
+against its exact normals (degrees, every point), its median local noise, and each adaptive
+smoothing's time as a ratio to the fixed k's in the same process. An accuracy bench first.
 
     python bench/adaptive_smoothing.py [--k 128] [--min-k 8 16 32] [--tuning 0] [--threads 2]
 """
@@ -65,27 +65,31 @@ def main() -> None:
     print(f"model {engine.metadata.get('hsurf.model_name')}, fixed k = {args.k}, "
           f"{args.threads} thread(s)")
     header = f"{'cloud':44s} {'points':>8s} {'noise':>6s} {'k=' + str(args.k):>7s}"
-    header += "".join(f" {'min ' + str(m):>7s}" for m in args.min_k) + "   time ratio"
+    header += "".join(f" {'min ' + str(m):>7s}" for m in args.min_k)
+    header += "   time ratio" + "".join(f" {'min ' + str(m):>7s}" for m in args.min_k)
     print(header)
     totals = np.zeros(1 + len(args.min_k))
-    ratios: list[float] = []
+    ratios: list[list[float]] = []
     count = 0
     for name, points, exact in clouds(args.tuning):
         cloud = hsurf.Cloud(points, threads=args.threads)
         merged = engine.estimate(cloud)
         fixed, base = timed_smoothing(cloud, merged, args.k, 0)
         errors = [rmse(angle_errors(fixed, exact))]
+        ratios.append([])
         for min_k in args.min_k:
             smoothed, seconds = timed_smoothing(cloud, merged, args.k, min_k)
             errors.append(rmse(angle_errors(smoothed, exact)))
-            ratios.append(seconds / base)
+            ratios[-1].append(seconds / base)
         noise = float(np.median(hsurf.local_noise(cloud)))
         totals += errors
         count += 1
         print(f"{name:44s} {len(points):8,d} {noise:6.3f} "
-              + " ".join(f"{e:7.3f}" for e in errors) + f"   {ratios[-1]:.2f}", flush=True)
-    print(f"{'mean':44s} {'':8s} {'':6s} " + " ".join(f"{t / count:7.3f}" for t in totals)
-          + f"   {np.median(ratios):.2f} (median)")
+              + " ".join(f"{e:7.3f}" for e in errors) + " " * 13
+              + " ".join(f"{r:7.2f}" for r in ratios[-1]), flush=True)
+    print(f"{'mean (time: median)':44s} {'':8s} {'':6s} "
+          + " ".join(f"{t / count:7.3f}" for t in totals) + " " * 13
+          + " ".join(f"{r:7.2f}" for r in np.median(ratios, axis=0)))
 
 
 if __name__ == "__main__":
