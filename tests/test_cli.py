@@ -412,4 +412,6 @@ def test_info_prints_the_runtime_the_metadata_and_the_default_mode(tmp_path, mod
     head = tmp_path / "head.onnx"
     head.write_bytes(constant_normal_model(32, point_normals=8))
     assert run("info", "--model", head) == 0
-    assert "default mode: fast" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "default mode: fast" in out
+    assert "fast_smoothing 128, fast_smoothing_min 0)" in out

@@ -321,7 +321,6 @@ def test_cli_heatmap_of_a_shape_outside_the_lists(folder, tmp_path, capsys):
 @pytest.mark.parametrize("extra, message", [
     (["--lists", "nope"], "list file not found"),
     (["--lists", "planes", "--heatmap", "ghost"], "not in"),
-    (["--lists", "planes", "--max-queries", "0"], "must be positive"),
 ])
 def test_cli_errors(folder, capsys, extra, message):
     assert cli.main(["eval", str(folder), "--threads", "1", *extra]) == 2

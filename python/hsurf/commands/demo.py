@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._argtypes import positive_int
+
 NAME = "demo"
 HELP = "run the default model on a synthetic LiDAR scan"
 
@@ -28,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-point", action="store_true",
                         help="one patch per point (the published method; slower) instead of "
                         "fast mode, which the demo uses when the model has a point head")
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--threads", type=positive_int, default=None)
     parser.add_argument("--seed", type=int, default=0)
 
 

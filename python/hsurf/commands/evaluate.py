@@ -7,6 +7,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+from ._argtypes import non_negative_int, positive_int
+
 NAME = "eval"
 HELP = "evaluate a model against PCA on a PCPNet-format folder and list files"
 
@@ -19,17 +21,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="list files, one column each (also looked up in FOLDER and "
                              "FOLDER/list, '.txt' optional)")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: shipped)")
-    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--threads", type=positive_int, default=None)
     parser.add_argument("--mode", choices=MODES, default="auto",
                         help="engine mode on the query points (default auto: fast when the "
                              "model has a point head; see hsurf normals --mode)")
-    parser.add_argument("--fast-smoothing", type=int, default=DEFAULT_FAST_SMOOTHING,
+    parser.add_argument("--fast-smoothing", type=non_negative_int, default=DEFAULT_FAST_SMOOTHING,
                         metavar="K", help="fast mode's smoothing neighbours (see hsurf normals; "
                                           "0: none)")
-    parser.add_argument("--fast-smoothing-min", type=int, default=DEFAULT_FAST_SMOOTHING_MIN,
-                        metavar="K", help="fast mode's adaptive smoothing: smallest K (see "
-                                          "hsurf normals; 0: a fixed K)")
-    parser.add_argument("--pca-k", nargs="+", type=int, default=[32, 64, 128], metavar="K",
+    parser.add_argument("--fast-smoothing-min", type=non_negative_int,
+                        default=DEFAULT_FAST_SMOOTHING_MIN, metavar="K",
+                        help="fast mode's adaptive smoothing: smallest K (see hsurf normals; "
+                             "0: a fixed K)")
+    parser.add_argument("--pca-k", nargs="+", type=positive_int, default=[32, 64, 128], metavar="K",
                         help="PCA neighbourhood sizes shown beside the model (default: 32 64 128)")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     parser.add_argument("--plot", type=Path, default=None,
@@ -38,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render the per-point errors of this shape")
     parser.add_argument("--heatmap-png", type=Path, default=None,
                         help="PNG of the heat-map (default: SHAPE-errors.png)")
-    parser.add_argument("--max-queries", type=int, default=None, metavar="N",
+    parser.add_argument("--max-queries", type=positive_int, default=None, metavar="N",
                         help="evaluate at most N query points per shape (seeded subsample)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the query subsample")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -63,8 +66,6 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.folder.is_dir():
         return _fail(f"folder not found: {args.folder}")
-    if args.max_queries is not None and args.max_queries < 1:
-        return _fail("--max-queries must be positive")
     if args.heatmap_png is not None and args.heatmap is None:
         return _fail("--heatmap-png needs --heatmap SHAPE")
     if args.heatmap is not None and missing_shapes(args.folder, [args.heatmap]):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._argtypes import non_negative_int, positive_int
+
 NAME = "export"
 HELP = "export a training checkpoint to an hsurf ONNX model (parity-checked)"
 
@@ -20,11 +22,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", choices=WEIGHT_CHOICES, default="auto",
                         help="the run's weight average (if it kept one: auto) or the weights "
                         "of its last step")
-    parser.add_argument("--patch-size", type=int, default=None,
+    parser.add_argument("--patch-size", type=positive_int, default=None,
                         help="points per patch to run the weights at (default: the size they "
                              "trained at; the layers work per point, so any multiple of 4 of "
                              "at least 4 x kNN works)")
-    parser.add_argument("--chunk", type=int, default=1,
+    parser.add_argument("--chunk", type=non_negative_int, default=1,
                         help="patches per step of the exported graph's loop (1, cache-friendly "
                              "on CPUs); 0 = one whole-batch graph (better on GPUs)")
 

@@ -14,7 +14,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..engine import DEFAULT_FAST_COVERAGE, DEFAULT_FAST_SMOOTHING, Engine, runtime_info
+    from ..engine import (
+        DEFAULT_FAST_COVERAGE,
+        DEFAULT_FAST_SMOOTHING,
+        DEFAULT_FAST_SMOOTHING_MIN,
+        Engine,
+        runtime_info,
+    )
 
     info = runtime_info()
     print(f"ONNX Runtime {info['version']}; providers: {', '.join(info['providers'])}")
@@ -22,7 +28,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"model: {engine.model_path or '(bytes)'}")
     if engine.has_fast_mode:
         print(f"  default mode: fast (point head, fast_coverage {DEFAULT_FAST_COVERAGE}, "
-              f"fast_smoothing {DEFAULT_FAST_SMOOTHING}); per-point with --mode per-point")
+              f"fast_smoothing {DEFAULT_FAST_SMOOTHING}, fast_smoothing_min "
+              f"{DEFAULT_FAST_SMOOTHING_MIN}); per-point with --mode per-point")
     else:
         print("  default mode: per-point (the model has no point head)")
     for key, value in sorted(engine.metadata.items()):

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._argtypes import non_negative_int, positive_float, positive_int
+
 NAME = "normals"
 HELP = "estimate normals of a point-cloud file"
 
@@ -33,35 +35,6 @@ def _viewpoint(text: str) -> np.ndarray:
     if len(values) != 3 or not np.isfinite(values).all():
         raise argparse.ArgumentTypeError(f"expected X,Y,Z (three numbers), got {text!r}")
     return np.array(values, dtype=np.float64)
-
-
-def _int_at_least(text: str, least: int, expected: str) -> int:
-    """`text` as an integer >= `least`; otherwise "expected <expected>, got <text>"."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = least - 1
-    if value < least:
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    return _int_at_least(text, 1, "a positive integer")
-
-
-def _non_negative_int(text: str) -> int:
-    return _int_at_least(text, 0, "a non-negative integer")
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not value > 0 or not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -81,11 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "tiles, the output folder")
     parser.add_argument("--model", type=Path, default=None,
                         help="ONNX model (default: the one shipped with hsurf)")
-    parser.add_argument("--threads", type=_positive_int, default=None,
+    parser.add_argument("--threads", type=positive_int, default=None,
                         help="CPU threads (default: all this process may use)")
-    parser.add_argument("--batch-size", type=_positive_int, default=None,
+    parser.add_argument("--batch-size", type=positive_int, default=None,
                         help="patches per network call (default: chosen from --memory-budget)")
-    parser.add_argument("--memory-budget", type=_positive_float, default=DEFAULT_MEMORY_BUDGET_MB,
+    parser.add_argument("--memory-budget", type=positive_float, default=DEFAULT_MEMORY_BUDGET_MB,
                         metavar="MB",
                         help="working memory of the run, MiB (default "
                              f"{DEFAULT_MEMORY_BUDGET_MB}); a quarter goes to each network "
@@ -100,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sensor position for --orient viewpoint (default: the origin for "
                              ".bin scans, the VIEWPOINT of a .pcd file); write "
                              "--viewpoint=-1,2,3 when X is negative")
-    parser.add_argument("--bin-columns", type=_positive_int, default=4, metavar="N",
+    parser.add_argument("--bin-columns", type=positive_int, default=4, metavar="N",
                         help="float32 values per point of a .bin input: 4 = KITTI/Velodyne "
                              "x y z intensity (default), 5 = nuScenes x y z intensity ring")
     parser.add_argument("--mode", choices=MODES, default="auto",
@@ -114,17 +87,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "per-point mode with a note")
     parser.add_argument("--per-point", dest="mode", action="store_const", const="per-point",
                         help="same as --mode per-point")
-    parser.add_argument("--fast-coverage", type=_positive_int, default=None, metavar="N",
+    parser.add_argument("--fast-coverage", type=positive_int, default=None, metavar="N",
                         help=f"fast mode: patches covering each point (default "
                              f"{DEFAULT_FAST_COVERAGE}, at most the model's point head; each "
                              "step up costs about as much as coverage 1 again and is a little "
                              "more accurate)")
-    parser.add_argument("--fast-smoothing", type=_non_negative_int,
+    parser.add_argument("--fast-smoothing", type=non_negative_int,
                         default=DEFAULT_FAST_SMOOTHING, metavar="K",
                         help=f"fast mode: bilateral smoothing of the normals over each point's "
                              f"K nearest points, edges kept (default {DEFAULT_FAST_SMOOTHING}; "
                              "0: none)")
-    parser.add_argument("--fast-smoothing-min", type=_non_negative_int,
+    parser.add_argument("--fast-smoothing-min", type=non_negative_int,
                         default=DEFAULT_FAST_SMOOTHING_MIN, metavar="K",
                         help="fast mode: adaptive smoothing, each point's K chosen between this "
                              "and --fast-smoothing from its local noise: the smaller on smooth "
@@ -137,11 +110,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     tiles.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="Dask scheduler address (e.g. tcp://host:8786); default: a local "
                             "process pool")
-    tiles.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+    tiles.add_argument("--workers", type=positive_int, default=None, metavar="N",
                        help="processes of the local pool (default: CPUs / --threads)")
-    tiles.add_argument("--retries", type=_non_negative_int, default=2, metavar="N",
+    tiles.add_argument("--retries", type=non_negative_int, default=2, metavar="N",
                        help="extra attempts for a failing tile (default 2)")
-    tiles.add_argument("--split-points", type=_positive_int, default=None, metavar="N",
+    tiles.add_argument("--split-points", type=positive_int, default=None, metavar="N",
                        help="cut files with more points into spatial cells, one task each "
                             "(default 10,000,000)")
     tiles.add_argument("--independent", action="store_true",

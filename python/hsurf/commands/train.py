@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._argtypes import positive_float, positive_int
+
 NAME = "train"
 HELP = "train (or resume) a model; needs hsurf[train]"
 
@@ -47,15 +49,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for checkpoints and log.jsonl; resumes if it has one")
     parser.add_argument("--data", type=Path, default=None,
                         help="folder with pcpnet_format/ and meshes/ (e.g. ../shared/data)")
-    parser.add_argument("--patch-size", type=int, default=700)
+    parser.add_argument("--patch-size", type=positive_int, default=700)
     parser.add_argument("--model-config", default=None,
                         help="JSON object of ModelConfig fields overriding the defaults, or "
                         "when resuming the checkpoint's (e.g. '{\"patch_size\": 512}': the "
                         "weights fit any patch size; the run records a new stage)")
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--total-patches", type=int, default=None)
-    parser.add_argument("--decay-every-patches", type=int, default=None)
-    parser.add_argument("--val-every-patches", type=int, default=None)
+    parser.add_argument("--batch-size", type=positive_int, default=32)
+    parser.add_argument("--total-patches", type=positive_int, default=None)
+    parser.add_argument("--decay-every-patches", type=positive_int, default=None)
+    parser.add_argument("--val-every-patches", type=positive_int, default=None)
     parser.add_argument("--ema-decay", type=_decay, default=None,
                         help="keep an exponential moving average of the weights with this "
                         "per-step decay, e.g. 0.999 (about the last 1,000 steps); exports use "
@@ -72,8 +74,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "clouds (striped ones give patches cut off on one side); default: "
                         "0.7 0.15 0.15 for a new run, the run's setting when resuming (a "
                         "change is recorded as a new stage)")
-    parser.add_argument("--max-minutes", type=float, default=None)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-minutes", type=positive_float, default=None)
+    parser.add_argument("--threads", type=positive_int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                         help="bfloat16 autocast for the forward pass (loss, BatchNorm statistics "
