@@ -76,35 +76,34 @@ Eigen::Vector3f linear_fit(const float* points, const float* normals, int64_t q,
 }  // namespace
 
 float local_noise(const float* points, const uint32_t* nbr, const float* d2, int count) {
+  count = std::min(count, kNoiseNeighbors);
   if (count < 7) return 0.0f;
   double spacing = 0.0;
   for (int j = 1; j < count; ++j) spacing += std::sqrt(double(d2[j]));
   spacing /= count - 1;
   if (!(spacing > 0.0)) return 0.0f;
+  // Fixed maximum sizes: the matrices live on the stack, no allocation per point.
+  using Offsets = Eigen::Matrix<double, 3, Eigen::Dynamic, Eigen::ColMajor, 3, kNoiseNeighbors>;
+  using Terms = Eigen::Matrix<double, 6, Eigen::Dynamic, Eigen::ColMajor, 6, kNoiseNeighbors>;
+  using Heights = Eigen::Matrix<double, Eigen::Dynamic, 1, Eigen::ColMajor, kNoiseNeighbors, 1>;
   // Offsets from the centroid in units of the spacing, so that the fit is scale-free.
-  Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
+  Offsets offsets(3, count);
   for (int j = 0; j < count; ++j)
-    centroid += Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3).cast<double>();
-  centroid /= count;
-  Eigen::Matrix3Xd offsets(3, count);
-  for (int j = 0; j < count; ++j)
-    offsets.col(j) =
-        (Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3).cast<double>() -
-         centroid) / spacing;
+    offsets.col(j) = Eigen::Map<const Eigen::Vector3f>(points + int64_t{nbr[j]} * 3).cast<double>();
+  const Eigen::Vector3d centroid = offsets.rowwise().mean();
+  offsets = (offsets.colwise() - centroid) / spacing;
   const Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> frame(offsets * offsets.transpose());
   const Eigen::Matrix3d axes = frame.eigenvectors();  // ascending: column 0 is the normal
-  Eigen::Matrix<double, 6, 6> normal = Eigen::Matrix<double, 6, 6>::Zero();
-  Eigen::Matrix<double, 6, 1> rhs = Eigen::Matrix<double, 6, 1>::Zero();
-  Eigen::VectorXd height(count);
-  Eigen::Matrix<double, 6, Eigen::Dynamic> terms(6, count);
+  Heights height(count);
+  Terms terms(6, count);
   for (int j = 0; j < count; ++j) {
     const Eigen::Vector3d local = axes.transpose() * offsets.col(j);
     const double u = local[2], v = local[1];
     terms.col(j) << u * u, u * v, v * v, u, v, 1.0;
     height[j] = local[0];
   }
-  normal.noalias() = terms * terms.transpose();
-  rhs.noalias() = terms * height;
+  Eigen::Matrix<double, 6, 6> normal = terms * terms.transpose();
+  const Eigen::Matrix<double, 6, 1> rhs = terms * height;
   // A tiny ridge keeps the system solvable when the points lie on a line (a LiDAR ring).
   normal.diagonal().array() += 1e-9 * normal.trace();
   const Eigen::Matrix<double, 6, 1> coef = normal.ldlt().solve(rhs);

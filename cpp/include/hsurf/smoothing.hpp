@@ -56,7 +56,8 @@ constexpr float kNoiseHigh = 0.10f;
 /// their mean distance to the point. Dimensionless; 0 for points on a plane or quadric. On
 /// 100k-point shapes about 0.15 at PCPNet's 0.12 % noise and 0.4 at 0.6 %; it levels off near
 /// 0.45 once the noise exceeds the spacing (the mean distance grows with it). 0 when
-/// count < 7 or the points coincide.
+/// count < 7 or the points coincide. Uses at most the first kNoiseNeighbors points, and
+/// allocates nothing.
 float local_noise(const float* points, const uint32_t* nbr, const float* d2, int count);
 
 /// The adaptive k for local noise `noise` (see Adaptive k above).
