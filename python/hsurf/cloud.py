@@ -59,6 +59,21 @@ class Cloud:
         )
 
 
+def _cloud_and_queries(
+    points: object, indices: object, threads: int | None
+) -> tuple[Cloud | None, np.ndarray | None]:
+    """`points` as a :class:`Cloud` (one is used as it is) and `indices` checked against it
+    (None when None). A cloud without rows gives None, after checking that `indices` is empty
+    too (any index into it is out of range)."""
+    if not isinstance(points, Cloud):
+        array = as_points(points)
+        if array.shape[0] == 0:
+            as_indices([] if indices is None else indices, 0)
+            return None, None
+        points = Cloud(array, threads=threads)
+    return points, None if indices is None else as_indices(indices, len(points))
+
+
 def _check_count(value: object, name: str, n: int, minimum: int = 1) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise InputError(f"{name} must be an integer, not {value!r}")

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_indices, as_points
-from .cloud import Cloud, _check_count
+from .cloud import _check_count, _cloud_and_queries
 
 
 def pca_normals(
@@ -23,14 +22,11 @@ def pca_normals(
     Raises:
         InputError: bad points or indices, or k outside [3, N].
     """
-    if not isinstance(points, Cloud):
-        points = as_points(points)
-        if points.shape[0] == 0:
-            as_indices([] if indices is None else indices, 0)
-            return np.zeros((0, 3), dtype=np.float32)
-    cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
-    queries = (np.arange(len(cloud), dtype=np.int64) if indices is None
-               else as_indices(indices, len(cloud)))
+    cloud, queries = _cloud_and_queries(points, indices, threads)
+    if cloud is None:
+        return np.zeros((0, 3), dtype=np.float32)
+    if queries is None:
+        queries = np.arange(len(cloud), dtype=np.int64)
     if queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     _check_count(k, "k", len(cloud), minimum=3)

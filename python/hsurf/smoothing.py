@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_indices, as_points, is_int, is_real
-from .cloud import Cloud, _check_count
+from ._validation import as_indices, is_int, is_real
+from .cloud import Cloud, _check_count, _cloud_and_queries
 from .engine import (
     DEFAULT_FAST_SMOOTHING,
     DEFAULT_FAST_SMOOTHING_FIT,
@@ -94,14 +94,8 @@ def local_noise(points: object, indices: object = None, threads: int | None = No
     Raises:
         InputError: bad points or indices.
     """
-    if not isinstance(points, Cloud):
-        points = as_points(points)
-        if points.shape[0] == 0:
-            as_indices([] if indices is None else indices, 0)  # any index is out of range
-            return np.zeros(0, dtype=np.float32)
-    cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
-    queries = None if indices is None else as_indices(indices, len(cloud))
-    if queries is not None and queries.size == 0:
+    cloud, queries = _cloud_and_queries(points, indices, threads)
+    if cloud is None or (queries is not None and queries.size == 0):
         return np.zeros(0, dtype=np.float32)
     return cloud._native.local_noise(queries, threads=cloud.threads)
 
