@@ -109,6 +109,25 @@ def test_empty_cloud_results(engine, fast_engine):
     assert engine.estimate(empty, indices=[]).shape == (0, 3)
     assert hsurf.pca_normals(empty).shape == (0, 3)
     assert hsurf.pca_normals(empty).dtype == np.float32
+    smoothed = hsurf.smooth_normals(empty, np.zeros((0, 3)))
+    assert smoothed.shape == (0, 3) and smoothed.dtype == np.float32
+    assert hsurf.smooth_normals(empty, np.zeros((0, 3)), indices=[]).shape == (0, 3)
+    noise = hsurf.local_noise(empty)
+    assert noise.shape == (0,) and noise.dtype == np.float32
+
+
+def test_empty_cloud_options_are_still_checked():
+    empty = np.zeros((0, 3))
+    with pytest.raises(hsurf.InputError, match=r"normals must have shape \(0, 3\)"):
+        hsurf.smooth_normals(empty, np.zeros((1, 3)))
+    with pytest.raises(hsurf.InputError, match="k must be a positive integer"):
+        hsurf.smooth_normals(empty, np.zeros((0, 3)), k=0)
+    with pytest.raises(hsurf.InputError, match="angle_scale"):
+        hsurf.smooth_normals(empty, np.zeros((0, 3)), angle_scale=-1.0)
+    with pytest.raises(hsurf.InputError, match="out of range"):
+        hsurf.smooth_normals(empty, np.zeros((0, 3)), indices=[0])
+    with pytest.raises(hsurf.InputError, match="out of range"):
+        hsurf.local_noise(empty, indices=[0])
 
 
 def test_indices_into_an_empty_cloud_are_out_of_range(engine):

@@ -70,6 +70,23 @@ def test_ctrl_c_in_fast_mode_during_seed_selection(sigint_deliverable):
     assert stopped - sent[0] < 0.5, f"took {stopped - sent[0]:.2f} s to stop"
 
 
+@pytest.mark.parametrize("job", ["smooth_normals", "local_noise"])
+def test_ctrl_c_in_standalone_smoothing_and_noise(job, sigint_deliverable):
+    points, normals = noisy_sphere(400_000, seed=11)
+    cloud = hsurf.Cloud(points, threads=1)
+    cloud.knn([0], 1)  # build the KD-tree first
+    run = {"smooth_normals": lambda: hsurf.smooth_normals(cloud, normals, k=128),
+           "local_noise": lambda: hsurf.local_noise(cloud)}[job]
+    sent = _interrupt_after(0.2)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    stopped = time.monotonic()
+    assert sent, "the run ended before the interrupt was sent"
+    assert stopped - sent[0] < 0.5, f"took {stopped - sent[0]:.2f} s to stop"
+    small = hsurf.Cloud(points[:2000], threads=1)  # the extension still works afterwards
+    assert np.isfinite(hsurf.local_noise(small)).all()
+
+
 @pytest.mark.parametrize("mode", ["per-point", "fast"])
 def test_interrupted_engine_stays_usable(mode, sigint_deliverable):
     points, _ = noisy_sphere(300_000, seed=12)

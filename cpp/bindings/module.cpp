@@ -300,10 +300,11 @@ PYBIND11_MODULE(_engine, m) {
             const float* src = normals.data();
             const int64_t* pq = q ? q->data() : nullptr;
             float* dst = out.mutable_data();
-            {
-              py::gil_scoped_release release;
-              smooth_normals(c.index(), src, pq, count, options, dst, threads);
-            }
+            run_interruptible(
+                [&](RunControl& control) {
+                  smooth_normals(c.index(), src, pq, count, options, dst, threads, &control);
+                },
+                count, nullptr);
             return out;
           },
           py::arg("normals"), py::arg("queries") = py::none(), py::arg("neighbors") = 64,
@@ -319,10 +320,11 @@ PYBIND11_MODULE(_engine, m) {
             py::array_t<float> out(count);
             const int64_t* pq = q ? q->data() : nullptr;
             float* dst = out.mutable_data();
-            {
-              py::gil_scoped_release release;
-              local_noise(c.index(), pq, count, dst, threads);
-            }
+            run_interruptible(
+                [&](RunControl& control) {
+                  local_noise(c.index(), pq, count, dst, threads, &control);
+                },
+                count, nullptr);
             return out;
           },
           py::arg("queries") = py::none(), py::arg("threads") = 1);

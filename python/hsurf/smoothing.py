@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validation import as_indices, is_int, is_real
-from .cloud import Cloud, _check_count, _cloud_and_queries
+from ._validation import is_int, is_real
+from .cloud import _check_count, _cloud_and_queries
 from .engine import (
     DEFAULT_FAST_SMOOTHING,
     DEFAULT_FAST_SMOOTHING_FIT,
@@ -50,23 +50,26 @@ def smooth_normals(
             reaches 0.10 (log-linear in between from 0.03), as fast mode's
             `fast_smoothing_min`.
     Returns:
-        (N, 3) or (B, 3) float32 unit normals.
+        (N, 3) or (B, 3) float32 unit normals; an empty cloud or empty `indices` give an
+        empty (0, 3) array.
     Raises:
         InputError: bad points, normals (shape, dtype, infinite values) or indices, k outside
             [1, N], min_k negative or not an integer, angle_scale not a positive number, or
             an unknown fit.
     """
-    cloud = points if isinstance(points, Cloud) else Cloud(points, threads=threads)
-    n = len(cloud)
+    cloud, queries = _cloud_and_queries(points, indices, threads)
+    n = 0 if cloud is None else len(cloud)
     unit = _unit_normals(normals, n)
-    queries = None if indices is None else as_indices(indices, n)
-    _check_count(k, "k", n)
+    if cloud is not None:
+        _check_count(k, "k", n)
+    elif not is_int(k) or k < 1:
+        raise InputError(f"k must be a positive integer, got {k!r}")
     if not is_real(angle_scale) or not np.isfinite(angle_scale) or angle_scale <= 0:
         raise InputError(f"angle_scale must be a positive number, got {angle_scale!r}")
     check_smoothing_fit(fit, "fit")
     if not is_int(min_k) or min_k < 0:
         raise InputError(f"min_k must be a non-negative integer, got {min_k!r}")
-    if queries is not None and queries.size == 0:
+    if cloud is None or (queries is not None and queries.size == 0):
         return np.zeros((0, 3), dtype=np.float32)
     return cloud._native.smooth_normals(unit, queries, neighbors=int(k),
                                         angle_scale=float(angle_scale), threads=cloud.threads,

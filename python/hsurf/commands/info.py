@@ -29,7 +29,8 @@ def run(args: argparse.Namespace) -> int:
     if engine.has_fast_mode:
         print(f"  default mode: fast (point head, fast_coverage {DEFAULT_FAST_COVERAGE}, "
               f"fast_smoothing {DEFAULT_FAST_SMOOTHING}, fast_smoothing_min "
-              f"{DEFAULT_FAST_SMOOTHING_MIN}); per-point with --mode per-point")
+              f"{DEFAULT_FAST_SMOOTHING_MIN}); `hsurf normals` and `hsurf eval` take "
+              "--mode per-point for the per-point mode")
     else:
         print("  default mode: per-point (the model has no point head)")
     for key, value in sorted(engine.metadata.items()):
