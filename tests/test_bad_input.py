@@ -245,6 +245,28 @@ def test_every_point_duplicated(engine, sphere):
     np.testing.assert_array_equal(normals[0::3], normals[2::3])
 
 
+@pytest.mark.parametrize("smoothing", [0, 32])
+def test_copies_get_one_normal_in_fast_mode(fast_bytes, smoothing):
+    # A seed's reach can end between two copies of a point, and a copy that is a seed takes
+    # the seed head's prediction: without shared accumulation the copies' normals differed by
+    # tens of degrees.
+    gen = np.random.default_rng(21)
+    surface = noisy_sphere(3000, seed=22, noise=0.02)[0]
+    copied = gen.choice(3000, 1000, replace=False)
+    points = np.concatenate([surface, surface[copied], surface[copied[:300]]])
+    engine = hsurf.Engine(fast_bytes, threads=2, mode="fast", fast_smoothing=smoothing)
+    normals = engine.estimate(points)
+    assert np.isfinite(normals).all() and unit_rows(normals)
+    np.testing.assert_array_equal(normals[3000:4000], normals[copied])
+    np.testing.assert_array_equal(normals[4000:], normals[copied[:300]])
+    # Selected targets: a target and its copy (requested or not) agree with each other.
+    targets = np.concatenate([copied[:50], 3000 + np.arange(50, 100)])
+    part = engine.estimate(points, indices=targets)
+    both = engine.estimate(points, indices=np.concatenate([copied[:50], 3000 + np.arange(50)]))
+    np.testing.assert_array_equal(both[:50], both[50:])
+    assert np.isfinite(part).all()
+
+
 def test_coincident_neighbourhood_smaller_than_the_patch(engine):
     gen = np.random.default_rng(5)
     points = np.concatenate([np.zeros((P - 1, 3)), gen.normal(size=(500, 3))])

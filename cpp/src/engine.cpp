@@ -168,6 +168,17 @@ void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t c
   } else {
     for (int64_t i = 0; i < n; ++i) row[static_cast<size_t>(i)] = i;
   }
+  // All copies of a requested point accumulate into its slot (fast_mode.hpp, "Copies").
+  const CoincidentGroups copies = coincident_groups(index, options_.threads, &control);
+  for (size_t g = 0; g + 1 < copies.starts.size(); ++g) {
+    const int64_t* first = copies.members.data() + copies.starts[g];
+    const int64_t* last = copies.members.data() + copies.starts[g + 1];
+    const int64_t* owner = std::find_if(
+        first, last, [&](int64_t i) { return row[static_cast<size_t>(i)] >= 0; });
+    if (owner == last) continue;
+    const int64_t slot = row[static_cast<size_t>(*owner)];
+    for (const int64_t* i = first; i != last; ++i) row[static_cast<size_t>(*i)] = slot;
+  }
   const std::vector<int64_t> seeds =
       select_seeds(index, queries, count, reach, fast, options_.threads, &control);
   control.check();
@@ -224,7 +235,7 @@ void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t c
   const float nan = std::numeric_limits<float>::quiet_NaN();
   parallel_for(total, options_.threads, [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
-      const int64_t slot = queries ? row[static_cast<size_t>(queries[r])] : r;
+      const int64_t slot = row[static_cast<size_t>(queries ? queries[r] : r)];
       const float* a = &acc[static_cast<size_t>(slot) * 6];
       float* dst = normals + r * 3;
       if (!(a[0] + a[3] + a[5] > 0.0f)) {

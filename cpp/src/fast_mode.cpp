@@ -5,8 +5,58 @@
 #include <random>
 
 #include "hsurf/errors.hpp"
+#include "hsurf/parallel.hpp"
 
 namespace hsurf {
+
+CoincidentGroups coincident_groups(const KnnIndex& index, int threads,
+                                   const RunControl* control) {
+  CoincidentGroups groups;
+  const int64_t n = index.cloud().size();
+  if (n < 2) return groups;
+  std::vector<char> has_copy(static_cast<size_t>(n), 0);
+  constexpr int64_t kChunk = 4096;
+  parallel_for((n + kChunk - 1) / kChunk, threads, [&](int64_t first, int64_t last) {
+    uint32_t nbr[2];
+    float d2[2];
+    for (int64_t c = first; c < last; ++c) {
+      if (control) control->check();
+      const int64_t end = std::min(n, (c + 1) * kChunk);
+      for (int64_t i = c * kChunk; i < end; ++i) {
+        index.query_one(i, 2, nbr, d2);
+        has_copy[static_cast<size_t>(i)] = d2[1] == 0.0f;
+      }
+    }
+  });
+  std::vector<int64_t> candidates;
+  for (int64_t i = 0; i < n; ++i)
+    if (has_copy[static_cast<size_t>(i)]) candidates.push_back(i);
+  if (control) control->check();
+  // Sorted by coordinates, then index: each group is a run of equal coordinates.
+  const float* xyz = index.cloud().local();
+  auto same = [xyz](int64_t a, int64_t b) {
+    return xyz[a * 3] == xyz[b * 3] && xyz[a * 3 + 1] == xyz[b * 3 + 1] &&
+           xyz[a * 3 + 2] == xyz[b * 3 + 2];
+  };
+  std::sort(candidates.begin(), candidates.end(), [xyz](int64_t a, int64_t b) {
+    for (int d = 0; d < 3; ++d)
+      if (xyz[a * 3 + d] != xyz[b * 3 + d]) return xyz[a * 3 + d] < xyz[b * 3 + d];
+    return a < b;
+  });
+  // A squared distance can underflow to 0 between points that differ: such a point has no copy.
+  for (size_t begin = 0; begin < candidates.size();) {
+    size_t end = begin + 1;
+    while (end < candidates.size() && same(candidates[begin], candidates[end])) ++end;
+    if (end - begin >= 2) {
+      groups.starts.push_back(static_cast<int64_t>(groups.members.size()));
+      groups.members.insert(groups.members.end(), candidates.begin() + begin,
+                            candidates.begin() + end);
+    }
+    begin = end;
+  }
+  if (!groups.starts.empty()) groups.starts.push_back(static_cast<int64_t>(groups.members.size()));
+  return groups;
+}
 
 std::vector<int64_t> select_seeds(const KnnIndex& index, const int64_t* targets, int64_t count,
                                   int reach, const FastOptions& options, int /*threads*/,

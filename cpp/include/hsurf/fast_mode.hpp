@@ -12,6 +12,10 @@
 // reach-th neighbour) has weight w = exp(-(d / r)^2 * 2) and is accumulated sign-free as
 // w * n n^T; the point's normal is the principal eigenvector of the sum.
 //
+// Copies. Points with identical coordinates share one accumulator (coincident_groups), so they
+// get one normal: a seed's reach can end between two copies of a point (kNN ties go to the lower
+// index), and a copy that is a seed takes the seed head's prediction where the others do not.
+//
 // Smoothing. With `smoothing` = k > 1, the merged normals are then smoothed bilaterally over
 // each point's k nearest points (smoothing.hpp). For selected targets, fast mode first
 // estimates the targets and their k nearest points, so a target's result is what the whole
@@ -36,6 +40,19 @@ struct FastOptions {
   SmoothingFit smoothing_fit = SmoothingFit::Linear;  ///< SmoothingOptions::fit
   int smoothing_min = 0;  ///< SmoothingOptions::min_neighbors (adaptive k); 0: fixed k
 };
+
+/// Groups of two or more points with identical (float32, re-centred) coordinates: group g is
+/// members[starts[g]] ... members[starts[g + 1] - 1], in ascending index order; `starts` ends
+/// with members.size() (and is empty when no point has a copy).
+struct CoincidentGroups {
+  std::vector<int64_t> members;
+  std::vector<int64_t> starts;
+};
+
+/// The coincident groups of the whole cloud: one 2-nearest-neighbour query per point, then a
+/// sort of the points that have a copy. Checks `control` (if given) every few thousand points.
+CoincidentGroups coincident_groups(const KnnIndex& index, int threads,
+                                   const RunControl* control = nullptr);
 
 /// Seeds (cloud indices) covering `targets` (all points when null) under the rule above.
 /// Checks `control` (if given) for cancellation every few thousand points.
