@@ -116,8 +116,12 @@ def test_empty_cloud_results(engine, fast_engine):
     assert noise.shape == (0,) and noise.dtype == np.float32
 
 
-def test_empty_cloud_options_are_still_checked():
+def test_empty_cloud_options_are_still_checked(sphere):
     empty = np.zeros((0, 3))
+    with pytest.raises(hsurf.InputError, match="k must be an integer >= 3"):
+        hsurf.pca_normals(empty, k=-5)
+    with pytest.raises(hsurf.InputError, match="k = 1 must be between 3"):
+        hsurf.pca_normals(sphere, k=1, indices=[])
     with pytest.raises(hsurf.InputError, match=r"normals must have shape \(0, 3\)"):
         hsurf.smooth_normals(empty, np.zeros((1, 3)))
     with pytest.raises(hsurf.InputError, match="k must be a positive integer"):
@@ -493,7 +497,8 @@ def test_repeated_indices_in_fast_mode(fast_engine, sphere):
 @pytest.mark.parametrize("kwargs", [
     {"threads": 0}, {"threads": -2}, {"threads": 1025}, {"threads": 2.0}, {"threads": "2"},
     {"threads": True}, {"batch_size": 0}, {"batch_size": -5}, {"batch_size": 2**40},
-    {"batch_size": 8.0}, {"memory_budget_mb": 0}, {"memory_budget_mb": -1},
+    {"batch_size": 8.0}, {"batch_size": 2**20 + 1}, {"memory_budget_mb": 0},
+    {"memory_budget_mb": -1},
     {"memory_budget_mb": float("nan")}, {"memory_budget_mb": float("inf")},
     {"memory_budget_mb": "64"}, {"device": "gpu"}, {"mode": "slow"},
     {"fast_reach": 0.0}, {"fast_reach": 1.5}, {"fast_reach": float("nan")},
@@ -536,6 +541,14 @@ def test_default_coverage_fits_a_one_point_head(fast_bytes, sphere):
     assert hsurf.Engine(fast_bytes).fast_coverage == DEFAULT_FAST_COVERAGE
     with pytest.raises(hsurf.InputError, match="fast_coverage = 2 must be at most"):
         hsurf.Engine(one, fast_coverage=2)
+
+
+def test_batch_size_limits(model_bytes):
+    assert hsurf.Engine(model_bytes, batch_size=2**20).batch_size == 2**20  # used as given
+    with pytest.raises(hsurf.InputError, match="at most 1048576"):
+        hsurf.Engine(model_bytes, batch_size=2**31 - 1)
+    # A positive budget below one byte is still a budget: the smallest batch.
+    assert hsurf.Engine(model_bytes, memory_budget_mb=1e-7).batch_size == 1
 
 
 def test_huge_budget_is_accepted(model_bytes, sphere):

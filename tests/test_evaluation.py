@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hsurf import Engine, cli
+from hsurf import Engine, InputError, cli
 from hsurf.evaluation import (
     Evaluation,
     evaluate,
@@ -127,6 +127,9 @@ def test_metrics_by_hand():
     # Every point exact: 100 % from the first step on, area 1 minus the first half-step.
     t = np.linspace(0, 90, 181)
     assert pgp_auc(t, pgp_curve(np.zeros(10), t)) == pytest.approx(1 - 0.25 / 90)
+    for bad_t, bad_c in [([], []), ([5.0], [1.0]), ([5.0, 5.0], [1.0, 2.0]), ([0, 1], [1.0])]:
+        with pytest.raises(ValueError, match="positive range"):
+            pgp_auc(np.array(bad_t), np.array(bad_c))
 
 
 def test_plane_lists_by_hand(folder):
@@ -206,6 +209,9 @@ def test_max_queries_is_a_seeded_subsample(folder):
     np.testing.assert_array_equal(a.query_indices, b.query_indices)
     assert not np.array_equal(a.query_indices, c.query_indices)
     assert np.isin(a.query_indices, shape.query_indices).all()  # drawn from the .pidx
+    for bad in (0, 10.0, True, "50"):
+        with pytest.raises(InputError, match="max_queries must be a positive integer"):
+            evaluate_shape(shape, pca_k=(32,), max_queries=bad, threads=1)
 
 
 def test_resolve_list(folder, tmp_path):

@@ -302,6 +302,16 @@ def test_bad_arguments(engine, tmp_path):
     big_batch = hsurf.Engine(heavy, threads=1, batch_size=64)
     with pytest.raises(hsurf.InputError, match="batch"):
         process_las(src, tmp_path / "o.las", big_batch, memory_budget_mb=16)
+    for budget in (0, -1, float("nan"), float("inf"), "10", None):
+        with pytest.raises(hsurf.InputError, match="memory_budget_mb must be a positive number"):
+            process_las(src, tmp_path / "o.las", engine, memory_budget_mb=budget)
+        with pytest.raises(hsurf.InputError, match="memory_budget_mb must be a positive number"):
+            estimate_tiled(engine, np.zeros((100, 3)), memory_budget_mb=budget)
+    with pytest.raises(hsurf.InputError, match="leaves nothing beside the read/write chunks"):
+        process_las(src, tmp_path / "o.las", engine, memory_budget_mb=1)
+    for chunk in (0, 100.5, "1000"):
+        with pytest.raises(hsurf.InputError, match="chunk_points must be a positive integer"):
+            process_las(src, tmp_path / "o.las", engine, chunk_points=chunk)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["text.las"]
 
 

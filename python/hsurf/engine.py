@@ -48,8 +48,8 @@ def check_smoothing_fit(value: object, name: str) -> str:
         raise InputError(f"{name} must be one of {', '.join(SMOOTHING_FITS)}, not {value!r}")
     return str(value)
 
-#: Largest batch_size accepted.
-_MAX_BATCH = 2**31 - 1
+#: Largest batch_size accepted (the native engine's own bound).
+_MAX_BATCH = 2**20
 
 
 def _neighbour_count(value: object, name: str) -> int:
@@ -67,7 +67,8 @@ class Engine:
         model: path of an ``.onnx`` file, its bytes, or None for the model shipped with hsurf.
         threads: CPU threads for patch extraction and for ONNX Runtime (default: all CPUs).
         device: ``"cpu"`` or ``"cuda"`` (needs ``onnxruntime-gpu``).
-        batch_size: patches per network call; None chooses it from `memory_budget_mb`.
+        batch_size: patches per network call, 1 to 1,048,576; None chooses it from
+            `memory_budget_mb`.
         memory_budget_mb: memory allowed for one batch of patches and network activations.
         mode: ``"per-point"`` (one patch per point, the published method), ``"fast"``
             (patch-to-patch: each patch predicts the normals of its M nearest points; needs a
@@ -160,7 +161,7 @@ class Engine:
             native,
             threads=self.threads,
             batch_size=int(batch_size or 0),
-            memory_budget=min(int(memory_budget_mb * 2**20), 2**62),
+            memory_budget=max(1, min(int(memory_budget_mb * 2**20), 2**62)),
         )
 
     @property
@@ -265,7 +266,8 @@ class Engine:
             (N, 3) or (B, 3) float32 unit normals. Rows are NaN where all neighbours of the
             point coincide (no normal is defined) or the model gives a zero or non-finite
             vector. An empty cloud or empty `indices` give an empty (0, 3) result. Ctrl-C
-            raises KeyboardInterrupt promptly (in fast mode, once the seeds are chosen).
+            raises KeyboardInterrupt promptly, in both modes (fast mode's seed selection
+            included).
         Raises:
             InputError: bad shape/dtype, NaN or inf, indices out of range or not integers, or
                 fewer points than the model's patch size.

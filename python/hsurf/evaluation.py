@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._validation import is_int
 from .cloud import Cloud
 from .engine import Engine
 from .errors import InputError
@@ -311,8 +312,8 @@ def evaluate_shape(
         InputError: if the shape has fewer points than the largest k or the patch size.
     """
     ks = _check_pca_k(pca_k)
-    if max_queries is not None and max_queries < 1:
-        raise InputError(f"max_queries must be positive, not {max_queries}")
+    if max_queries is not None and (not is_int(max_queries) or max_queries < 1):
+        raise InputError(f"max_queries must be a positive integer or None, not {max_queries!r}")
     needed = max(ks + ([engine.patch_size] if engine is not None else []), default=1)
     if len(shape) < needed:
         raise InputError(f"{shape.name} has {len(shape)} points; evaluating needs {needed}")

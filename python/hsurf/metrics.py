@@ -50,7 +50,8 @@ def pgp_auc(thresholds: np.ndarray, curve: np.ndarray) -> float:
     """Normalised area (0-1) under a PGP curve (percent vs degrees) over its threshold range."""
     t = np.asarray(thresholds, dtype=np.float64)
     c = np.asarray(curve, dtype=np.float64) / 100.0
+    if t.ndim != 1 or t.size < 2 or c.shape != t.shape or not float(t[-1] - t[0]) > 0:
+        raise ValueError("thresholds must be a 1-D array spanning a positive range, with one "
+                         "curve value each")
     span = float(t[-1] - t[0])
-    if t.size < 2 or span <= 0:
-        raise ValueError("thresholds must span a positive range")
     return float(np.sum((c[1:] + c[:-1]) * np.diff(t)) / 2.0 / span)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._validation import is_int
 from .cloud import _check_count, _cloud_and_queries
+from .errors import InputError
 
 
 def pca_normals(
@@ -24,12 +26,14 @@ def pca_normals(
     """
     cloud, queries = _cloud_and_queries(points, indices, threads)
     if cloud is None:
+        if not is_int(k) or k < 3:
+            raise InputError(f"k must be an integer >= 3, got {k!r}")
         return np.zeros((0, 3), dtype=np.float32)
+    _check_count(k, "k", len(cloud), minimum=3)
     if queries is None:
         queries = np.arange(len(cloud), dtype=np.int64)
     if queries.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
-    _check_count(k, "k", len(cloud), minimum=3)
     out = np.empty((len(queries), 3), dtype=np.float32)
     chunk = max(1, 4_000_000 // max(k, 1))  # bounds the temporary patch array (~48 MB)
     for start in range(0, len(queries), chunk):

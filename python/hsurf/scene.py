@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points, as_viewpoint
+from ._validation import as_points, as_viewpoint, is_int, is_real
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
@@ -106,6 +106,7 @@ def estimate_tiled(
         (N, 3) float32 unit normals (NaN rows as in :meth:`Engine.estimate`). See the module
         docstring for the exactness rule.
     """
+    budget = _budget_bytes(memory_budget_mb)
     pts = as_points(points)
     if pts.dtype != np.float64:
         pts = pts.astype(np.float64)
@@ -114,7 +115,6 @@ def estimate_tiled(
     if n == 0:
         return out
     _check_count(engine, n)
-    budget = memory_budget_mb * 2**20
     limit = _cloud_limit(engine, budget, strict=False)
     block = _block_bytes(budget)
     bbox = np.concatenate([pts.min(axis=0), pts.max(axis=0)])
@@ -190,7 +190,9 @@ def process_las(
         raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
     vp = _checked_viewpoint(orient, viewpoint)
 
-    budget = memory_budget_mb * 2**20
+    budget = _budget_bytes(memory_budget_mb)
+    if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
+        raise InputError(f"chunk_points must be a positive integer or None, not {chunk_points!r}")
     header = _read_header(laspy, src)
     n = int(header.point_count)
     if n:
@@ -205,9 +207,13 @@ def process_las(
     if chunk_points is None:
         io_bytes = min(64 * 2**20, budget / 8)
         chunk_points = int(np.clip(io_bytes // (2 * record + 128), 10_000, 1_000_000))
-    elif chunk_points < 1:
-        raise InputError(f"chunk_points must be positive, not {chunk_points!r}")
-    chunk_bytes = chunk_points * (2 * record + 128)
+    chunk_bytes = int(chunk_points) * (2 * record + 128)
+    if chunk_bytes >= budget:
+        raise InputError(
+            f"the memory budget ({memory_budget_mb} MiB) leaves nothing beside the read/write "
+            f"chunks of {chunk_points} points ({chunk_bytes / 2**20:.1f} MiB); raise "
+            "memory_budget_mb or lower chunk_points"
+        )
     limit = _cloud_limit(engine, budget - chunk_bytes)
     block = _block_bytes(budget)
 
@@ -262,6 +268,13 @@ def _engine_batch_bytes(engine: Engine) -> int:
     if per_patch <= 0:
         per_patch = p * 16384
     return engine.batch_size * (per_patch + p * 3 * 4 * 2 + 64)
+
+
+def _budget_bytes(memory_budget_mb: object) -> float:
+    """`memory_budget_mb` in bytes; InputError unless it is a positive, finite number."""
+    if not is_real(memory_budget_mb) or not 0 < memory_budget_mb < math.inf:
+        raise InputError(f"memory_budget_mb must be a positive number, not {memory_budget_mb!r}")
+    return float(memory_budget_mb) * 2**20
 
 
 def _cloud_limit(engine: Engine, budget_bytes: float, strict: bool = True) -> int:
