@@ -254,6 +254,34 @@ def test_unreadable_input(tmp_path, model, capsys, name, data, message):
     assert not (tmp_path / "o.ply").exists()
 
 
+def test_damaged_laz_to_las_is_a_file_error(tmp_path, model, capsys):
+    """The LAS-to-LAS path reads through its own chunked reader: same errors as the others."""
+    gen = np.random.default_rng(3)
+    hsurf.write(tmp_path / "good.laz", gen.normal(size=(20_000, 3)))
+    raw = (tmp_path / "good.laz").read_bytes()
+    (tmp_path / "cut.laz").write_bytes(raw[: len(raw) * 2 // 3])
+    assert run("normals", tmp_path / "cut.laz", "-o", tmp_path / "o.las", "--model", model) == 2
+    assert "cut.laz: cannot read as LAS/LAZ" in error_line(capsys)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith((".o.las", "o.las"))]
+
+
+def test_las_output_of_non_finite_points_is_refused_before_the_work(tmp_path, model, sphere,
+                                                                     capsys, monkeypatch):
+    points = sphere[1].copy()
+    points[:7] = np.nan
+    hsurf.write(tmp_path / "holes.xyz", points)
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("estimated before refusing the output")
+
+    monkeypatch.setattr(hsurf.Engine, "estimate", no_work)
+    assert run("normals", tmp_path / "holes.xyz", "-o", tmp_path / "o.las", "--model",
+               model) == 2
+    assert "7 points have NaN or infinite coordinates, which .las cannot store" in \
+        error_line(capsys)
+    assert not (tmp_path / "o.las").exists()
+
+
 def test_output_folder_does_not_exist(tmp_path, model, sphere, capsys):
     out = tmp_path / "missing" / "o.ply"
     assert run("normals", sphere[0], "-o", out, "--model", model) == 2

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import struct
+import time
 import warnings
 
 import numpy as np
@@ -364,6 +366,60 @@ def test_bad_las_files(tmp_path):
             hsurf.read(tmp_path / name)
 
 
+def test_las_record_counts_beyond_the_file_fail_at_once(tmp_path):
+    """laspy loops over a header's VLR count: 10^8 of them took minutes before this check."""
+    points, _ = cloud(500)
+    hsurf.write(tmp_path / "good.las", points)
+    raw = (tmp_path / "good.las").read_bytes()
+    cases = {
+        "vlrs.las": (raw[:100] + struct.pack("<I", 10**8) + raw[104:], "variable-length"),
+        "evlrs.las": (raw[:235] + struct.pack("<QI", len(raw), 3) + raw[247:], "extended"),
+    }
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        start = time.monotonic()
+        with pytest.raises(PointCloudFileError, match=f"{name}: truncated or corrupt.*{message}"):
+            hsurf.read(tmp_path / name)
+        assert time.monotonic() - start < 5
+
+
+def test_damaged_laz_is_a_file_error(tmp_path):
+    points, _ = cloud(20_000)
+    hsurf.write(tmp_path / "good.laz", points)
+    raw = (tmp_path / "good.laz").read_bytes()
+    (tmp_path / "cut.laz").write_bytes(raw[: len(raw) * 2 // 3])
+    flipped = bytearray(raw)
+    for i in range(len(raw) // 2, len(raw) // 2 + 64):
+        flipped[i] ^= 0xFF
+    (tmp_path / "flipped.laz").write_bytes(bytes(flipped))
+    for name in ("cut.laz", "flipped.laz"):
+        try:
+            got, _ = hsurf.read(tmp_path / name)
+        except PointCloudFileError as exc:
+            assert name in str(exc)
+        else:  # the decoder may not notice flipped bytes; it must not make up points then
+            assert name == "flipped.laz" and len(got) == len(points)
+
+
+def test_out_of_range_integers_and_garbled_npy_headers(tmp_path):
+    pcd = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z label\nSIZE 4 4 4 4\nTYPE F F F U\n"
+           "COUNT 1 1 1 1\nWIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA ascii\n"
+           "0 0 0 1\n1 1 1 -1\n")
+    (tmp_path / "negative.pcd").write_text(pcd)
+    with pytest.raises(PointCloudFileError, match="negative.pcd.*out of range"):
+        hsurf.read(tmp_path / "negative.pcd")
+    ply = ("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+           "property float z\nproperty uchar red\nend_header\n0 0 0 1\n1 1 1 300\n")
+    (tmp_path / "wide.ply").write_text(ply)
+    with pytest.raises(PointCloudFileError, match="wide.ply"):
+        hsurf.read(tmp_path / "wide.ply")
+    np.save(tmp_path / "good.npy", np.zeros((5, 3)))
+    raw = (tmp_path / "good.npy").read_bytes()
+    (tmp_path / "garbled.npy").write_bytes(raw.replace(b"(", b"\xff", 1))
+    with pytest.raises(PointCloudFileError, match="garbled.npy"):
+        hsurf.read(tmp_path / "garbled.npy")
+
+
 # --- errors, atomic writes ---------------------------------------------------------------------
 
 def test_read_errors(tmp_path):
@@ -396,6 +452,23 @@ def test_write_errors(tmp_path):
     with pytest.raises(InputError, match="no option"):
         hsurf.write(tmp_path / "a.ply", points, encoding="ascii")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_long_output_names(tmp_path):
+    """The temporary name beside the target must stay a valid name: 240 characters is."""
+    points, normals = cloud(50)
+    target = tmp_path / ("a" * 240 + ".ply")
+    io.check_output(target)
+    hsurf.write(target, points, normals)
+    np.testing.assert_array_equal(hsurf.read(target)[0], points)
+    assert [p.name for p in tmp_path.iterdir()] == [target.name]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")
+def test_output_folder_where_no_file_can_be_made():
+    # /proc refuses new files even to root, which ignores permission bits.
+    with pytest.raises(PointCloudFileError, match="cannot create a file in /proc"):
+        io.check_output("/proc/normals.ply")
 
 
 @pytest.mark.parametrize("error", [RuntimeError, KeyboardInterrupt])

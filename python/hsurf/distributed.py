@@ -74,7 +74,7 @@ from .engine import (
     Engine,
 )
 from .errors import InputError, ModelError, PointCloudFileError
-from .io.atomic import atomic_output
+from .io.atomic import atomic_output, temporary_prefix
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
            "process_tiles"]
@@ -512,9 +512,10 @@ def _remove_stale_temporaries(out: Path, names: list[str]) -> None:
     """Temporary files atomic writes of killed tasks left beside this run's outputs."""
     for name in names:
         suffix = Path(name).suffix
-        for stale in out.glob(f".{glob.escape(name)}.*.tmp{suffix}"):
+        for stale in out.glob(f"{glob.escape(temporary_prefix(name))}*.tmp{suffix}"):
             stale.unlink(missing_ok=True)
-        for stale in (out / WORK_FOLDER / "done").glob(f".{glob.escape(name)}.json.*.tmp.json"):
+        done = out / WORK_FOLDER / "done"
+        for stale in done.glob(f"{glob.escape(temporary_prefix(name + '.json'))}*.tmp.json"):
             stale.unlink(missing_ok=True)
 
 

@@ -48,6 +48,8 @@ from ._validation import as_points, as_viewpoint, is_int, is_real
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
+from .io import las as las_io
+from .io.atomic import temporary_prefix
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
 
@@ -196,7 +198,7 @@ def process_las(
     header = _read_header(laspy, src)
     n = int(header.point_count)
     if n:
-        _check_count(engine, n)
+        _check_count(engine, n, src)
     if orient == "mst" and n * MST_BYTES_PER_POINT > budget:
         raise InputError(
             f"orient='mst' needs about {n * MST_BYTES_PER_POINT / 2**20:.0f} MiB for {n} points, "
@@ -218,7 +220,8 @@ def process_las(
     block = _block_bytes(budget)
 
     try:
-        work = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".hsurf-tiles", dir=folder))
+        work = Path(tempfile.mkdtemp(prefix=temporary_prefix(dst.name), suffix=".hsurf-tiles",
+                                     dir=folder))
     except OSError as exc:
         raise PointCloudFileError(f"{dst}: cannot create a folder in {folder}: {exc}") from exc
     try:
@@ -306,10 +309,11 @@ def _checked_viewpoint(orient: str | None, viewpoint: object) -> np.ndarray | No
     return as_viewpoint(viewpoint) if orient == "viewpoint" else None
 
 
-def _check_count(engine: Engine, n: int) -> None:
+def _check_count(engine: Engine, n: int, source: Path | None = None) -> None:
     if n < engine.patch_size:
+        cloud = f"{source}: the file" if source is not None else "the cloud"
         raise InputError(
-            f"the cloud has {n} points; this model needs at least {engine.patch_size} "
+            f"{cloud} has {n} points; this model needs at least {engine.patch_size} "
             "(its patch size)"
         )
 
@@ -772,10 +776,14 @@ def _import_laspy() -> ModuleType:
 
 
 def _read_header(laspy: ModuleType, path: Path) -> Any:
+    las_io.check_record_counts(path)
     try:
         with laspy.open(path) as reader:
+            las_io.check_point_data(path, reader.header)
             return copy.deepcopy(reader.header)
-    except (OSError, ValueError, laspy.LaspyException) as exc:
+    except las_io.read_errors(laspy) as exc:
+        if isinstance(exc, PointCloudFileError):
+            raise
         raise PointCloudFileError(f"{path}: cannot read as LAS/LAZ: {exc}") from exc
 
 
@@ -783,7 +791,7 @@ def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
     try:
         with laspy.open(path) as reader:
             yield from reader.chunk_iterator(chunk_points)
-    except (OSError, ValueError, laspy.LaspyException) as exc:
+    except las_io.read_errors(laspy) as exc:
         raise PointCloudFileError(f"{path}: cannot read as LAS/LAZ: {exc}") from exc
 
 

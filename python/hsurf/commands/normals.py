@@ -192,6 +192,11 @@ def run(args: argparse.Namespace) -> int:
     method, viewpoint = _orientation(args, attributes)
     engine = _engine(args)
     finite = np.isfinite(points).all(axis=1)
+    if args.output.suffix.lower() in las and not finite.all():
+        raise InputError(
+            f"{args.input}: {int((~finite).sum())} points have NaN or infinite coordinates, "
+            f"which {args.output.suffix} cannot store; write .ply, .pcd, .xyz or .npy instead"
+        )
     usable = points if finite.all() else points[finite]
     if len(usable) < engine.patch_size:
         raise InputError(

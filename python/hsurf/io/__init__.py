@@ -9,15 +9,15 @@ LiDAR scans: KITTI/Velodyne x y z intensity by default). The attribute conventio
 from __future__ import annotations
 
 import os
-import struct
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
-from ._common import NORMALS, VIEWPOINT, Attributes
-from .atomic import atomic_output
+from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
+from .atomic import atomic_output, temporary_prefix
 from .formats import FORMATS, Format, format_for
 from .las import SOURCE as LAS_SOURCE
 from .las import LasSource
@@ -39,7 +39,6 @@ __all__ = [
 ]
 
 #: Errors of parsers and libraries that mean "this file is not what its extension says".
-_READ_ERRORS = (OSError, ValueError, EOFError, KeyError, IndexError, struct.error, RuntimeError)
 
 
 def read(
@@ -79,7 +78,7 @@ def read(
             f"{path}: not enough memory to read it as {fmt.name} (does its header declare "
             "more points than it holds?)"
         ) from exc
-    except _READ_ERRORS as exc:
+    except READ_ERRORS as exc:
         raise PointCloudFileError(
             f"{path}: cannot read as {fmt.name}: {type(exc).__name__}: {exc}"
         ) from exc
@@ -87,9 +86,9 @@ def read(
 
 
 def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
-    """Checks before any work that `path` can be written: known extension, existing folder, and
-    (with `normals`) a format that stores normals. Returns the format; raises
-    PointCloudFileError otherwise."""
+    """Checks before any work that `path` can be written: known extension, an existing folder
+    where a file can be created, and (with `normals`) a format that stores normals. Returns the
+    format; raises PointCloudFileError otherwise."""
     path = Path(path)
     fmt = format_for(path, writing=True)
     folder = path.parent if str(path.parent) else Path(".")
@@ -97,6 +96,11 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
         raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
     if path.is_dir():
         raise PointCloudFileError(f"{path}: is a folder, not a file name")
+    try:  # a folder we may not write to fails here, before any work
+        with tempfile.NamedTemporaryFile(prefix=temporary_prefix(path.name), dir=folder):
+            pass
+    except OSError as exc:
+        raise PointCloudFileError(f"{path}: cannot create a file in {folder}: {exc}") from exc
     if normals and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "

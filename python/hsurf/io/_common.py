@@ -14,6 +14,8 @@ Attribute conventions (every reader and writer follows them):
 
 from __future__ import annotations
 
+import struct
+import tokenize
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
+
+#: What a reader of a damaged file can raise, beside PointCloudFileError: reported as
+#: PointCloudFileError naming the file (OverflowError: values or counts beyond their type;
+#: TokenError and SyntaxError: a garbled .npy header; RuntimeError: the LAZ decoder).
+READ_ERRORS = (OSError, ValueError, EOFError, KeyError, IndexError, OverflowError, struct.error,
+               RuntimeError, SyntaxError, tokenize.TokenError)
 
 #: name -> per-point array, or reserved metadata under names starting with "_".
 Attributes = dict[str, Any]

@@ -25,6 +25,18 @@ def _umask() -> int:
     return mask
 
 
+#: Bytes of the target's name kept in a temporary name (file systems allow 255 in all).
+_NAME_BYTES = 200
+
+
+def temporary_prefix(name: str) -> str:
+    """``.NAME.``, the start of the temporary names beside a file called NAME; a long NAME is
+    cut to its first 200 bytes, so that the temporary name stays a valid file name."""
+    while len(os.fsencode(name)) > _NAME_BYTES:
+        name = name[:-1]
+    return f".{name}."
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yields a temporary path in the target's folder; it replaces `path` only on success.
@@ -38,8 +50,8 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     if not folder.is_dir():
         raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
-                                        dir=folder)
+        fd, tmp_name = tempfile.mkstemp(prefix=temporary_prefix(path.name),
+                                        suffix=f".tmp{path.suffix}", dir=folder)
     except OSError as exc:
         raise PointCloudFileError(f"{path}: cannot create a file in {folder}: {exc}") from exc
     tmp = Path(tmp_name)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
-from ._common import NORMALS, Attributes, normals_to_write, point_attributes
+from ._common import NORMALS, READ_ERRORS, Attributes, normals_to_write, point_attributes
 
 SOURCE = "_las"
 NORMAL_DIMENSIONS = ("NormalX", "NormalY", "NormalZ")
@@ -56,25 +57,66 @@ class LasSource:
         return len(self.record)
 
 
+#: Bytes of the fixed part of a variable-length record and of an extended one (LAS 1.0-1.4).
+_VLR_HEADER_BYTES = 54
+_EVLR_HEADER_BYTES = 60
+
+
+def read_errors(laspy: Any) -> tuple[type[BaseException], ...]:
+    """What laspy and its LAZ backend raise on a damaged file."""
+    return (laspy.errors.LaspyException, *READ_ERRORS)
+
+
+def check_record_counts(path: Path) -> None:
+    """Refuses a header whose VLR or EVLR count cannot fit in the file, before laspy opens it
+    (laspy loops over a declared count of 100 million for minutes)."""
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        head = handle.read(247)
+    if len(head) < 104 or head[:4] != b"LASF":
+        return  # not a LAS header: laspy names the problem
+    header_size, _, vlrs = struct.unpack_from("<HII", head, 94)
+    if header_size + vlrs * _VLR_HEADER_BYTES > size:
+        raise PointCloudFileError(
+            f"{path}: truncated or corrupt: its header declares {vlrs} variable-length "
+            f"records, more than the file's {size} bytes can hold"
+        )
+    if head[25] >= 4 and len(head) >= 247:
+        start, evlrs = struct.unpack_from("<QI", head, 235)
+        if evlrs and start + evlrs * _EVLR_HEADER_BYTES > size:
+            raise PointCloudFileError(
+                f"{path}: truncated or corrupt: its header declares {evlrs} extended "
+                f"variable-length records from byte {start}, beyond the file's {size} bytes"
+            )
+
+
+def check_point_data(path: Path, header: Any) -> None:
+    """Refuses an uncompressed file shorter than the points its header declares."""
+    if header.are_points_compressed:
+        return
+    declared = int(header.point_count)
+    need = header.offset_to_point_data + declared * header.point_format.size
+    size = path.stat().st_size
+    if need > size:
+        raise PointCloudFileError(
+            f"{path}: truncated or lying header: it declares {declared} points "
+            f"({need} bytes with the header) but the file has {size} bytes"
+        )
+
+
 def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     """Points (N, 3) float64, every dimension as an attribute, and the ``"_las"`` source."""
     import laspy
 
     declared = "?"
+    check_record_counts(path)
     try:
         with laspy.open(str(path)) as reader:
             header = reader.header
             declared = str(int(header.point_count))
-            if not header.are_points_compressed:
-                need = header.offset_to_point_data + int(declared) * header.point_format.size
-                size = path.stat().st_size
-                if need > size:
-                    raise PointCloudFileError(
-                        f"{path}: truncated or lying header: it declares {declared} points "
-                        f"({need} bytes with the header) but the file has {size} bytes"
-                    )
+            check_point_data(path, header)
             las = reader.read()
-    except (laspy.errors.LaspyException, RuntimeError, ValueError, OSError) as exc:
+    except read_errors(laspy) as exc:
         if isinstance(exc, PointCloudFileError):
             raise
         raise PointCloudFileError(f"{path}: not a readable LAS/LAZ file: {exc}") from exc

@@ -197,7 +197,10 @@ def _ascii_column(tokens: np.ndarray, name: str, dt: np.dtype) -> np.ndarray:
         return tokens.astype(np.uint32).view(np.float32)
     if dt.kind == "f":
         return tokens.astype(dt)
-    wide = tokens.astype(np.uint64 if dt.kind == "u" else np.int64)
+    try:
+        wide = tokens.astype(np.uint64 if dt.kind == "u" else np.int64)
+    except OverflowError:  # e.g. "-1" in an unsigned field
+        raise ValueError(f"values out of range for {dt}") from None
     info = np.iinfo(dt)
     if wide.size and (wide.min() < info.min or wide.max() > info.max):
         raise ValueError(f"values out of range for {dt}")
