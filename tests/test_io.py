@@ -295,6 +295,10 @@ def test_npy_plain_and_structured(tmp_path):
     (tmp_path / "cut.npy").write_bytes((tmp_path / "rec.npy").read_bytes()[:-50])
     with pytest.raises(PointCloudFileError, match="cut.npy"):
         hsurf.read(tmp_path / "cut.npy")
+    hsurf.write(tmp_path / "scan.las", points)  # a LAS file given the wrong extension
+    (tmp_path / "scan.las").rename(tmp_path / "scan.npy")
+    with pytest.raises(PointCloudFileError, match="scan.npy: not a NumPy .npy file"):
+        hsurf.read(tmp_path / "scan.npy")
 
 
 def test_bin_columns(tmp_path):

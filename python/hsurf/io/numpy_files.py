@@ -36,6 +36,11 @@ def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attribut
 
 def read_npy(path: Path) -> tuple[np.ndarray, Attributes]:
     """Points (N, 3) float64 and attributes."""
+    with open(path, "rb") as handle:
+        magic = handle.read(6)
+    if magic != b"\x93NUMPY":  # np.load would call any other file pickled data
+        raise PointCloudFileError(f"{path}: not a NumPy .npy file (it does not start with "
+                                  "the .npy signature)")
     data = np.load(path, allow_pickle=False)
     if data.dtype.names is not None:
         return _read_structured(path, data)
