@@ -333,6 +333,48 @@ def test_cli_errors(folder, capsys, extra, message):
     assert message in capsys.readouterr().err
 
 
+def test_cli_output_destinations_are_checked_before_the_evaluation(folder, tmp_path, capsys,
+                                                                 monkeypatch):
+    import hsurf.evaluation
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("evaluated before checking the outputs")
+
+    monkeypatch.setattr(hsurf.evaluation, "evaluate", no_work)
+    for option, value in [("--json", tmp_path / "no" / "r.json"), ("--plot", tmp_path),
+                          ("--heatmap-png", tmp_path / "no" / "h.png")]:
+        extra = ["--heatmap", "sphere"] if option == "--heatmap-png" else []
+        code = cli.main(["eval", str(folder), "--lists", "planes", "--threads", "1", option,
+                         str(value), *extra])
+        assert code == 2, option
+        assert option in capsys.readouterr().err
+
+
+def test_list_files_comments_bom_and_bad_bytes(folder, tmp_path):
+    from hsurf.training.data.pcpnet import PcpnetFormatError, read_list
+
+    listing = tmp_path / "commented.txt"
+    listing.write_bytes(b"\xef\xbb\xbfsphere\r\n# the planes come next\n\nplane_exact\n")
+    assert read_list(listing) == ["sphere", "plane_exact"]
+    (tmp_path / "latin1.txt").write_bytes(b"sphere\nplan\xe9\n")
+    with pytest.raises(PcpnetFormatError, match="latin1.txt:2: not UTF-8 text"):
+        read_list(tmp_path / "latin1.txt")
+
+
+def test_shape_without_usable_queries_is_skipped_with_a_reason(tmp_path):
+    points, normals = _sphere(2000, seed=5)
+    root = tmp_path / "pcpnet"
+    write_shape(root, "good", points, normals, np.arange(0, 2000, 20))
+    write_shape(root, "blank", points, normals)
+    (root / "blank.pidx").write_text("")
+    (root / "list.txt").write_text("good\nblank\n")
+    result = evaluate(root, ["list"], pca_k=(32,), threads=1)
+    entry = result.lists[0]
+    assert entry.shapes == ["good"] and list(entry.skipped) == ["blank"]
+    assert "no query point with a ground-truth normal" in entry.skipped["blank"]
+    assert math.isfinite(result.rmse_table()["PCA k=32"]["list"])
+
+
 # ---------------------------------------------------------------------------
 # Real data
 

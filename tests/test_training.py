@@ -581,3 +581,108 @@ def test_validation_weighs_point_errors_as_fast_mode_merges_them():
                                np.sqrt(np.sum(weights * errors**2) / np.sum(weights)), rtol=1e-4)
     assert out["points_merged:clean"] < out["points:clean"]  # far points count less
     assert out["clean"] < 1e-3
+
+
+# --- hsurf train: stopping and refusing ------------------------------------------------------
+
+
+def _copy_run(trained_run, folder):
+    import shutil
+
+    run, _, _ = trained_run
+    shutil.copy(run / "checkpoint.pt", folder / "checkpoint.pt")
+    return folder
+
+
+def _interrupt_in_update(monkeypatch, signals: int) -> None:
+    """Sends `signals` SIGINTs from inside the weight update of the run's next step: the middle
+    of an optimisation step, where an immediate KeyboardInterrupt left a half-updated state."""
+    import os
+    import signal
+
+    original = Trainer.update_average
+    sent = []
+
+    def update(self):
+        if not sent:
+            sent.append(True)
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGINT)
+        original(self)
+
+    monkeypatch.setattr(Trainer, "update_average", update)
+
+
+def test_ctrl_c_lets_the_training_step_finish_then_saves(trained_run, tmp_path, monkeypatch,
+                                                         capsys):
+    from hsurf import cli
+    from hsurf.training.train import load_checkpoint
+
+    run = _copy_run(trained_run, tmp_path)
+    before = load_checkpoint(run / "checkpoint.pt")
+    _interrupt_in_update(monkeypatch, signals=1)
+    assert cli.main(["train", "--run-dir", str(run), "--total-patches", "400", "--threads",
+                     "1", "--quiet"]) == 130
+    assert "stopping after this training step" in capsys.readouterr().err
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["step"] == before["step"] + 1  # the step in progress, and no further
+    assert state["patches_seen"] == before["patches_seen"] + 8
+    adam = {int(s["step"]) for s in state["optimizer"]["state"].values()}
+    assert adam == {state["step"]}  # every parameter updated as often as the count says
+
+
+def test_second_ctrl_c_stops_at_once_without_saving(trained_run, tmp_path, monkeypatch, capsys):
+    from hsurf import cli
+
+    run = _copy_run(trained_run, tmp_path)
+    saved = (run / "checkpoint.pt").read_bytes()
+    _interrupt_in_update(monkeypatch, signals=2)
+    assert cli.main(["train", "--run-dir", str(run), "--total-patches", "400", "--threads",
+                     "1", "--quiet"]) == 130
+    assert "not saved" in capsys.readouterr().err
+    assert (run / "checkpoint.pt").read_bytes() == saved
+
+
+def test_train_refuses_what_it_would_silently_get_wrong(trained_run, tmp_path, capsys):
+    from hsurf import cli
+
+    run = _copy_run(trained_run, tmp_path)
+    saved = (run / "checkpoint.pt").read_bytes()
+    base = ["train", "--run-dir", str(run), "--total-patches", "88", "--threads", "1",
+            "--quiet"]
+    cases = [
+        (["--from-checkpoint", str(run / "checkpoint.pt")], "already holds a run"),
+        (["--batch-size", "4"], "--batch-size 4: the run in"),
+        (["--patch-size", "64"], "--model-config"),
+        (["--seed", "5"], "--seed 5"),
+        (["--model-config", "{patch_size: 64}"], "--model-config: not valid JSON"),
+        (["--model-config", "[1, 2]"], "expected a JSON object"),
+        (["--model-config", '{"bogus": 1}'], "unknown ModelConfig keys"),
+        (["--model-config", '{"la_channels": 4}'], "do not fit this model configuration"),
+        (["--data", str(tmp_path / "nowhere")], "no such folder"),
+        (["--data", str(tmp_path)], "neither pcpnet_format/ nor meshes/"),
+        (["--device", "nodev"], "--device 'nodev'"),
+    ]
+    for extra, message in cases:
+        assert cli.main(base + extra) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert (run / "checkpoint.pt").read_bytes() == saved
+    # The same values as the run's are fine.
+    assert cli.main(base + ["--batch-size", "8", "--patch-size", "32", "--seed", "0"]) == 0
+
+
+def test_checkpoints_that_are_not_ours(tmp_path):
+    from hsurf.errors import InputError
+    from hsurf.training.train import load_checkpoint, model_from_checkpoint
+
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(300))
+    (tmp_path / "empty.pt").write_bytes(b"")
+    torch.save({"a": 1}, tmp_path / "other.pt")
+    for name, message in [("random.pt", "not an hsurf training checkpoint"),
+                          ("empty.pt", "not an hsurf training checkpoint"),
+                          ("other.pt", "not an hsurf training checkpoint"),
+                          ("missing.pt", "no such file")]:
+        with pytest.raises(InputError, match=message):
+            load_checkpoint(tmp_path / name)
+        with pytest.raises(InputError, match=message):
+            model_from_checkpoint(tmp_path / name)

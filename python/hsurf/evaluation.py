@@ -309,7 +309,8 @@ def evaluate_shape(
             `seed` (same draw for a given shape and seed).
         threads: threads of the KD-tree and PCA (default: the engine's, else all CPUs).
     Raises:
-        InputError: if the shape has fewer points than the largest k or the patch size.
+        InputError: if the shape has fewer points than the largest k or the patch size, or
+            no query point with a ground-truth normal (an empty .pidx, say).
     """
     ks = _check_pca_k(pca_k)
     if max_queries is not None and (not is_int(max_queries) or max_queries < 1):
@@ -323,6 +324,9 @@ def evaluate_shape(
     valid = np.isfinite(length) & (length > 0)
     dropped = int(np.count_nonzero(~valid))
     queries, truth = queries[valid], truth[valid]
+    if queries.size == 0:
+        raise InputError(f"{shape.name} has no query point with a ground-truth normal "
+                         f"({source}; {dropped} with a zero or non-finite normal)")
 
     cloud = Cloud(shape.points, threads=threads if threads is not None
                   else (engine.threads if engine is not None else None))

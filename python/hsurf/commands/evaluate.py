@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+import tempfile
 from pathlib import Path
 
 from ._argtypes import non_negative_int, positive_int
@@ -52,6 +53,22 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _destination_problem(path: Path) -> str | None:
+    """Why a file cannot be written at `path` (folder missing or not writable, or a folder
+    there), or None."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        return f"{path}: the folder {folder} does not exist"
+    if path.is_dir():
+        return f"{path}: is a folder, not a file name"
+    try:
+        with tempfile.NamedTemporaryFile(prefix=".hsurf-eval-check.", dir=folder):
+            pass
+    except OSError as exc:
+        return f"{path}: cannot create a file in {folder}: {exc}"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from ..engine import Engine
     from ..evaluation import (
@@ -73,6 +90,14 @@ def run(args: argparse.Namespace) -> int:
     wants_plot = args.plot is not None or args.heatmap is not None
     if wants_plot and importlib.util.find_spec("matplotlib") is None:
         return _fail("--plot and --heatmap need matplotlib: pip install 'hsurf[eval]'")
+    heatmap_png = None
+    if args.heatmap is not None:
+        heatmap_png = args.heatmap_png or Path(f"{args.heatmap}-errors.png")
+    for option, path in (("--json", args.json), ("--plot", args.plot),
+                         ("--heatmap-png", heatmap_png)):
+        problem = None if path is None else _destination_problem(path)
+        if problem:  # found before the evaluation, not after it
+            return _fail(f"{option} {problem}")
 
     engine = Engine(model=args.model, threads=args.threads, mode=args.mode,
                     fast_smoothing=args.fast_smoothing,
@@ -97,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         plot_pgp_curves(result, args.plot)
         print(f"wrote {args.plot}")
     if args.heatmap is not None:
-        output = args.heatmap_png or Path(f"{args.heatmap}-errors.png")
+        output = heatmap_png
         try:
             shape = read_shape(args.folder, args.heatmap)
         except PcpnetFormatError as exc:

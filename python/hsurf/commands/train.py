@@ -49,12 +49,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for checkpoints and log.jsonl; resumes if it has one")
     parser.add_argument("--data", type=Path, default=None,
                         help="folder with pcpnet_format/ and meshes/ (e.g. ../shared/data)")
-    parser.add_argument("--patch-size", type=positive_int, default=700)
+    parser.add_argument("--patch-size", type=positive_int, default=None,
+                        help="patch size of a new run (default 700); a resumed run keeps its "
+                        "own (--model-config changes it)")
     parser.add_argument("--model-config", default=None,
                         help="JSON object of ModelConfig fields overriding the defaults, or "
                         "when resuming the checkpoint's (e.g. '{\"patch_size\": 512}': the "
                         "weights fit any patch size; the run records a new stage)")
-    parser.add_argument("--batch-size", type=positive_int, default=32)
+    parser.add_argument("--batch-size", type=positive_int, default=None,
+                        help="patches per step of a new run (default 32); a resumed run keeps "
+                        "its own")
     parser.add_argument("--total-patches", type=positive_int, default=None)
     parser.add_argument("--decay-every-patches", type=positive_int, default=None)
     parser.add_argument("--val-every-patches", type=positive_int, default=None)
@@ -81,7 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bfloat16 autocast for the forward pass (loss, BatchNorm statistics "
                         "and weights stay float32); default: off for a new run, the run's "
                         "setting when resuming")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None,
+                        help="random seed of a new run (default 0); a resumed run keeps its own")
     parser.add_argument("--from-checkpoint", type=Path, default=None,
                         help="start from this checkpoint (weights.pt or checkpoint.pt)")
     parser.add_argument("--retain-freed-memory", action=argparse.BooleanOptionalAction,

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import platform
 import time
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import InputError
 from .config import WEIGHT_CHOICES, ModelConfig
 from .dataset import DataConfig, TrainingStream, ValidationSet, build_validation_set
 from .loss import hsurf_loss
@@ -222,6 +224,7 @@ class Trainer:
         #: which it began (a run resumed with another patch size or head adds a stage).
         self.stages: list[dict] = [self._stage()]
         self.resumed_from: str | None = None
+        self._stop_requested = False
         #: the weight average (state_dict keys, float32) and the step at which it began
         self.average: dict[str, torch.Tensor] | None = None
         self.average_since_step: int | None = None
@@ -272,9 +275,15 @@ class Trainer:
         (the head's parameters then keep their initial values)."""
         state = load_checkpoint(path)
         weights = {k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()}
+        shapes = self.model.state_dict()
+        wrong = [f"{k} {tuple(v.shape)} (the model's: {tuple(shapes[k].shape)})"
+                 for k, v in weights.items() if k in shapes and v.shape != shapes[k].shape]
+        if wrong:
+            raise InputError(f"{path}: its weights do not fit this model configuration: "
+                             + ", ".join(wrong[:3]) + (" ..." if len(wrong) > 3 else ""))
         missing, unexpected = self.model.load_state_dict(weights, strict=False)
         if unexpected or any(not k.startswith("point_") for k in missing):
-            raise ValueError(f"{path} does not match the model: missing {missing}, "
+            raise InputError(f"{path} does not match the model: missing {missing}, "
                              f"unexpected {unexpected}")
         if missing:  # a new head: the optimizer state of the old parameter list does not fit
             state = {k: v for k, v in state.items() if k != "optimizer"}
@@ -357,8 +366,19 @@ class Trainer:
         self.log(record)
         return metrics
 
+    def request_stop(self) -> None:
+        """Makes :meth:`train` stop after the step in progress (safe from a signal handler)."""
+        self._stop_requested = True
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested
+
     def train(self, max_minutes: float | None = None, progress: bool = True) -> dict:
-        """Trains until `total_patches` or `max_minutes`; returns the last validation metrics."""
+        """Trains until `total_patches`, `max_minutes` or :meth:`request_stop`; returns the last
+        validation metrics. Saves the checkpoints on the way out, unless an exception came in
+        the middle of an optimisation step (the parameters would be half updated): the last
+        checkpoint saved is kept then."""
         cfg = self.train_config
         if self._stream is None:
             self._stream = TrainingStream(
@@ -384,8 +404,9 @@ class Trainer:
         self.log({"kind": "session", "step": self.step, "patches_seen": self.patches_seen,
                   "hardware": hardware, "bf16": cfg.bf16, "resumed_from": self.resumed_from,
                   "wall_seconds": round(self.wall_seconds, 1)})
+        updating = False
         try:
-            while self.patches_seen < cfg.total_patches:
+            while self.patches_seen < cfg.total_patches and not self._stop_requested:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 t0 = time.monotonic()
@@ -405,10 +426,12 @@ class Trainer:
                     raise FloatingPointError(f"loss became {loss_value} at step {self.step}")
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                updating = True  # from here to the patch count, the state is in between
                 self.optimizer.step()
                 self.step += 1
                 self.update_average()
                 self.patches_seen += len(patches)
+                updating = False
                 elapsed = time.monotonic() - t0
                 self.wall_seconds += elapsed
                 self.hardware_seconds[hardware] = self.hardware_seconds.get(hardware, 0.0) + elapsed
@@ -437,7 +460,13 @@ class Trainer:
         finally:
             if bar is not None:
                 bar.close()
-            self.save()
+            if updating:
+                import sys
+
+                print(f"interrupted inside optimisation step {self.step}: not saved, the last "
+                      f"checkpoint in {self.run_dir} is kept", file=sys.stderr)
+            else:
+                self.save()
         return metrics
 
 
@@ -470,10 +499,16 @@ def last_validation_at(state: dict, patch_size: int) -> dict | None:
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict:
-    """Loads a checkpoint dict and checks its format."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    """Loads a checkpoint dict and checks its format (InputError if it is not one)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as exc:
+        raise InputError(f"{path} is not an hsurf training checkpoint (torch.load: "
+                         f"{type(exc).__name__}: {exc})") from exc
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not an hsurf training checkpoint ({CHECKPOINT_FORMAT})")
+        raise InputError(f"{path} is not an hsurf training checkpoint ({CHECKPOINT_FORMAT})")
     return state
 
 
@@ -490,7 +525,7 @@ def model_from_checkpoint(path: str | os.PathLike[str],
     state = load_checkpoint(path)
     has_average = "model_average" in state
     if weights == "average" and not has_average:
-        raise ValueError(f"{path} has no weight average (the run trained with ema_decay 0)")
+        raise InputError(f"{path} has no weight average (the run trained with ema_decay 0)")
     use_average = has_average and weights != "latest"
     model = HSurfNet(ModelConfig.from_dict(state["model_config"]))
     source = state["model_average"] if use_average else state["model"]

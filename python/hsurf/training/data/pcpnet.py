@@ -170,14 +170,24 @@ def read_index_file(path: str | Path, n_points: int) -> np.ndarray:
 
 
 def read_list(path: str | Path) -> list[str]:
-    """Shape names listed in a PCPNet list file, one per line (blank lines ignored).
+    """Shape names listed in a PCPNet list file, one per line (blank lines and lines starting
+    with ``#`` ignored).
 
-    Surrounding whitespace (including Windows line ends) is stripped.
+    Surrounding whitespace (including Windows line ends) is stripped. Raises
+    PcpnetFormatError for a file that is not UTF-8 text.
     """
     path = Path(path)
     _require_file(path)
-    with path.open("r", encoding="utf-8") as stream:
-        return [line.strip() for line in stream if line.strip()]
+    names = []
+    with path.open("rb") as stream:
+        for number, raw in enumerate(stream, start=1):
+            try:
+                line = raw.decode("utf-8").strip().lstrip("\ufeff")  # a BOM on line 1
+            except UnicodeDecodeError:
+                raise PcpnetFormatError(path, number, "not UTF-8 text") from None
+            if line and not line.startswith("#"):
+                names.append(line)
+    return names
 
 
 def read_shape(folder: str | Path, name: str) -> Shape:
