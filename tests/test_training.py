@@ -232,6 +232,20 @@ def test_export_rejects_a_patch_size_the_model_cannot_run(trained_run, tmp_path,
     assert not list(tmp_path.iterdir())
 
 
+def test_export_checks_its_destination_before_the_work(trained_run, tmp_path, monkeypatch):
+    from hsurf.training import export
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("loaded the checkpoint before checking the output")
+
+    monkeypatch.setattr(export, "model_from_checkpoint", no_work)
+    run, _, _ = trained_run
+    with pytest.raises(hsurf.PointCloudFileError, match="does not exist"):
+        export.export_checkpoint(run / "checkpoint.pt", tmp_path / "no" / "m.onnx")
+    with pytest.raises(hsurf.PointCloudFileError, match="is a folder"):
+        export.export_checkpoint(run / "checkpoint.pt", tmp_path)
+
+
 def test_export_refuses_a_model_that_fails_parity(trained_run, tmp_path, monkeypatch):
     from hsurf.training import export
 

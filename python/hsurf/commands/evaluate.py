@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
-import tempfile
 from pathlib import Path
 
 from ._argtypes import non_negative_int, positive_int
@@ -53,24 +52,9 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _destination_problem(path: Path) -> str | None:
-    """Why a file cannot be written at `path` (folder missing or not writable, or a folder
-    there), or None."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        return f"{path}: the folder {folder} does not exist"
-    if path.is_dir():
-        return f"{path}: is a folder, not a file name"
-    try:
-        with tempfile.NamedTemporaryFile(prefix=".hsurf-eval-check.", dir=folder):
-            pass
-    except OSError as exc:
-        return f"{path}: cannot create a file in {folder}: {exc}"
-    return None
-
-
 def run(args: argparse.Namespace) -> int:
     from ..engine import Engine
+    from ..errors import PointCloudFileError
     from ..evaluation import (
         evaluate,
         evaluate_shape,
@@ -79,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         plot_shape_heatmap,
         write_json,
     )
+    from ..io.atomic import check_destination
     from ..training.data.pcpnet import PcpnetFormatError, missing_shapes, read_shape
 
     if not args.folder.is_dir():
@@ -95,9 +80,11 @@ def run(args: argparse.Namespace) -> int:
         heatmap_png = args.heatmap_png or Path(f"{args.heatmap}-errors.png")
     for option, path in (("--json", args.json), ("--plot", args.plot),
                          ("--heatmap-png", heatmap_png)):
-        problem = None if path is None else _destination_problem(path)
-        if problem:  # found before the evaluation, not after it
-            return _fail(f"{option} {problem}")
+        try:  # before the evaluation, not after it
+            if path is not None:
+                check_destination(path)
+        except PointCloudFileError as exc:
+            return _fail(f"{option} {exc}")
 
     engine = Engine(model=args.model, threads=args.threads, mode=args.mode,
                     fast_smoothing=args.fast_smoothing,

@@ -9,7 +9,6 @@ LiDAR scans: KITTI/Velodyne x y z intensity by default). The attribute conventio
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from ..errors import InputError, PointCloudFileError
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
-from .atomic import atomic_output, temporary_prefix
+from .atomic import atomic_output, check_destination
 from .formats import FORMATS, Format, format_for
 from .las import SOURCE as LAS_SOURCE
 from .las import LasSource
@@ -91,16 +90,7 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
     format; raises PointCloudFileError otherwise."""
     path = Path(path)
     fmt = format_for(path, writing=True)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
-    if path.is_dir():
-        raise PointCloudFileError(f"{path}: is a folder, not a file name")
-    try:  # a folder we may not write to fails here, before any work
-        with tempfile.NamedTemporaryFile(prefix=temporary_prefix(path.name), dir=folder):
-            pass
-    except OSError as exc:
-        raise PointCloudFileError(f"{path}: cannot create a file in {folder}: {exc}") from exc
+    check_destination(path)
     if normals and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "

@@ -37,6 +37,22 @@ def temporary_prefix(name: str) -> str:
     return f".{name}."
 
 
+def check_destination(path: str | os.PathLike[str]) -> None:
+    """Checks before any work that a file can be written at `path`: its folder exists and a
+    file can be created in it, and `path` is not a folder. Raises PointCloudFileError."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
+    if path.is_dir():
+        raise PointCloudFileError(f"{path}: is a folder, not a file name")
+    try:  # a folder this process may not write to (whatever the permission bits say)
+        with tempfile.NamedTemporaryFile(prefix=temporary_prefix(path.name), dir=folder):
+            pass
+    except OSError as exc:
+        raise PointCloudFileError(f"{path}: cannot create a file in {folder}: {exc}") from exc
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yields a temporary path in the target's folder; it replaces `path` only on success.

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..errors import HsurfError, InputError
-from ..io.atomic import atomic_output
+from ..io.atomic import atomic_output, check_destination
 from .inference_graph import export_lean_onnx
 from .train import model_from_checkpoint
 
@@ -149,6 +149,7 @@ def export_checkpoint(checkpoint: str | os.PathLike[str], output: str | os.PathL
     if patch_size is not None and (isinstance(patch_size, bool)
                                    or not isinstance(patch_size, int)):
         raise InputError(f"patch_size must be an integer, not {patch_size!r}")
+    check_destination(output)  # before the export and its parity check
     model, state = model_from_checkpoint(checkpoint, weights)
     trained_patch_size = int(state["model_config"]["patch_size"])
     if patch_size is not None and patch_size != trained_patch_size:
