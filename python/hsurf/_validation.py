@@ -55,6 +55,13 @@ def is_real(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
+def check_memory_budget(memory_budget_mb: object) -> float:
+    """`memory_budget_mb` (MiB) as a float; InputError unless it is a positive, finite number."""
+    if not is_real(memory_budget_mb) or not 0 < memory_budget_mb < float("inf"):
+        raise InputError(f"memory_budget_mb must be a positive number, not {memory_budget_mb!r}")
+    return float(memory_budget_mb)
+
+
 def as_points(points: object) -> np.ndarray:
     """Returns `points` as an (N, 3) float32 or float64 array (no copy when already one).
 

@@ -11,7 +11,15 @@ import numpy as np
 from . import _engine
 from ._runtime import ensure_runtime
 from ._validation import MODES as MODES  # re-exported: hsurf.engine.MODES
-from ._validation import as_indices, as_points, check_mode, check_threads, is_int, is_real
+from ._validation import (
+    as_indices,
+    as_points,
+    check_memory_budget,
+    check_mode,
+    check_threads,
+    is_int,
+    is_real,
+)
 from .cloud import Cloud
 from .errors import InputError, ModelError
 from .models import default_model_path
@@ -133,9 +141,7 @@ class Engine:
         ):
             raise InputError(f"batch_size must be a positive integer (at most {_MAX_BATCH}) or "
                              f"None, not {batch_size!r}")
-        if not is_real(memory_budget_mb) or not 0 < memory_budget_mb < float("inf"):
-            raise InputError(f"memory_budget_mb must be a positive number, not "
-                             f"{memory_budget_mb!r}")
+        check_memory_budget(memory_budget_mb)
         ensure_runtime()
         if model is None:
             model = default_model_path()

@@ -44,12 +44,12 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points, as_viewpoint, is_int, is_real
+from ._validation import as_points, as_viewpoint, check_memory_budget, is_int
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
 from .io import las as las_io
-from .io.atomic import temporary_prefix
+from .io.atomic import atomic_output, temporary_prefix
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
 
@@ -108,7 +108,7 @@ def estimate_tiled(
         (N, 3) float32 unit normals (NaN rows as in :meth:`Engine.estimate`). See the module
         docstring for the exactness rule.
     """
-    budget = _budget_bytes(memory_budget_mb)
+    budget = check_memory_budget(memory_budget_mb) * 2**20
     pts = as_points(points)
     if pts.dtype != np.float64:
         pts = pts.astype(np.float64)
@@ -192,7 +192,7 @@ def process_las(
         raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
     vp = _checked_viewpoint(orient, viewpoint)
 
-    budget = _budget_bytes(memory_budget_mb)
+    budget = check_memory_budget(memory_budget_mb) * 2**20
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
         raise InputError(f"chunk_points must be a positive integer or None, not {chunk_points!r}")
     header = _read_header(laspy, src)
@@ -271,13 +271,6 @@ def _engine_batch_bytes(engine: Engine) -> int:
     if per_patch <= 0:
         per_patch = p * 16384
     return engine.batch_size * (per_patch + p * 3 * 4 * 2 + 64)
-
-
-def _budget_bytes(memory_budget_mb: object) -> float:
-    """`memory_budget_mb` in bytes; InputError unless it is a positive, finite number."""
-    if not is_real(memory_budget_mb) or not 0 < memory_budget_mb < math.inf:
-        raise InputError(f"memory_budget_mb must be a positive number, not {memory_budget_mb!r}")
-    return float(memory_budget_mb) * 2**20
 
 
 def _cloud_limit(engine: Engine, budget_bytes: float, strict: bool = True) -> int:
@@ -845,7 +838,6 @@ def _orient_file_mst(laspy: ModuleType, src: Path, normals_file: Path, n: int,
 def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,
                chunk_points: int, viewpoint: np.ndarray | None) -> None:
     """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions."""
-    from .io.atomic import atomic_output
     from .orient import orient_normals
 
     header = _read_header(laspy, src)

@@ -31,6 +31,7 @@ import math
 import os
 import pickle
 import platform
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -386,8 +387,6 @@ class Trainer:
                 point_normals=self.model_config.num_out if self.model_config.point_head else 0)
         bar = None
         if progress:
-            import sys
-
             from tqdm import tqdm
 
             interactive = sys.stderr.isatty()
@@ -461,8 +460,6 @@ class Trainer:
             if bar is not None:
                 bar.close()
             if updating:
-                import sys
-
                 print(f"interrupted inside optimisation step {self.step}: not saved, the last "
                       f"checkpoint in {self.run_dir} is kept", file=sys.stderr)
             else:
