@@ -261,7 +261,7 @@ def test_damaged_laz_to_las_is_a_file_error(tmp_path, model, capsys):
     raw = (tmp_path / "good.laz").read_bytes()
     (tmp_path / "cut.laz").write_bytes(raw[: len(raw) * 2 // 3])
     assert run("normals", tmp_path / "cut.laz", "-o", tmp_path / "o.las", "--model", model) == 2
-    assert "cut.laz: cannot read as LAS/LAZ" in error_line(capsys)
+    assert "cut.laz: not a readable LAS/LAZ file" in error_line(capsys)
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith((".o.las", "o.las"))]
 
 

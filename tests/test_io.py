@@ -108,6 +108,25 @@ def test_text_variants(tmp_path):
     assert "normals" not in attributes and len(attributes) == 3  # colours are not normals
 
 
+def test_semicolons_quoted_names_and_a_byte_order_mark(tmp_path):
+    """Spreadsheet exports: ';' tables, quoted column names, a BOM, a header written with
+    another separator than the rows."""
+    expected = [[1, 2, 3], [4, 5, 6.5]]
+    (tmp_path / "semi.csv").write_text("x;y;z;intensity\n1;2;3;9\n4;5;6.5;8\n")
+    points, attributes = hsurf.read(tmp_path / "semi.csv")
+    np.testing.assert_array_equal(points, expected)
+    np.testing.assert_array_equal(attributes["intensity"], [9, 8])
+    (tmp_path / "quoted.csv").write_text('"X","Y","Z"\n1,2,3\n4,5,6.5\n')
+    np.testing.assert_array_equal(hsurf.read(tmp_path / "quoted.csv")[0], expected)
+    (tmp_path / "bom.xyz").write_bytes(b"\xef\xbb\xbf1 2 3\n4 5 6.5\n")
+    np.testing.assert_array_equal(hsurf.read(tmp_path / "bom.xyz")[0], expected)
+    (tmp_path / "mixed.csv").write_text("x y z\n# rows follow\n1,2,3\n4,5,6.5\n")
+    np.testing.assert_array_equal(hsurf.read(tmp_path / "mixed.csv")[0], expected)
+    (tmp_path / "decimal.csv").write_text("x;y;z\n1,5;2;3\n")
+    with pytest.raises(PointCloudFileError, match="decimal commas are not read"):
+        hsurf.read(tmp_path / "decimal.csv")
+
+
 def test_text_file_without_rows_reads_as_empty_without_a_warning(tmp_path):
     (tmp_path / "h.xyz").write_text("# no points yet\nx y z nx ny nz\n")
     (tmp_path / "abc.xyz").write_text("a b c\n")

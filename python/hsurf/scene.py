@@ -777,7 +777,7 @@ def _read_header(laspy: ModuleType, path: Path) -> Any:
     except las_io.read_errors(laspy) as exc:
         if isinstance(exc, PointCloudFileError):
             raise
-        raise PointCloudFileError(f"{path}: cannot read as LAS/LAZ: {exc}") from exc
+        raise las_io.unreadable(path, exc) from exc
 
 
 def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
@@ -785,7 +785,7 @@ def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
         with laspy.open(path) as reader:
             yield from reader.chunk_iterator(chunk_points)
     except las_io.read_errors(laspy) as exc:
-        raise PointCloudFileError(f"{path}: cannot read as LAS/LAZ: {exc}") from exc
+        raise las_io.unreadable(path, exc) from exc
 
 
 def _spill_coordinates(laspy: ModuleType, src: Path, coords: Path, chunk_points: int,

@@ -104,6 +104,11 @@ def check_point_data(path: Path, header: Any) -> None:
         )
 
 
+def unreadable(path: Path, exc: BaseException) -> PointCloudFileError:
+    """The error for a file that laspy cannot read (one wording for every LAS/LAZ path)."""
+    return PointCloudFileError(f"{path}: not a readable LAS/LAZ file: {exc}")
+
+
 def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     """Points (N, 3) float64, every dimension as an attribute, and the ``"_las"`` source."""
     import laspy
@@ -119,7 +124,7 @@ def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     except read_errors(laspy) as exc:
         if isinstance(exc, PointCloudFileError):
             raise
-        raise PointCloudFileError(f"{path}: not a readable LAS/LAZ file: {exc}") from exc
+        raise unreadable(path, exc) from exc
     except MemoryError as exc:
         raise PointCloudFileError(
             f"{path}: not enough memory for the {declared} points its header declares"

@@ -1,8 +1,9 @@
 """Text tables: ``x y z [more columns]`` per line (.xyz, .txt, .pts, .csv).
 
-Reading accepts whitespace- or comma-separated numbers, comment lines starting with ``#`` or
-``//``, a first line holding the point count (Leica .pts; checked against the rows), and a
-first line of column names (``x y z nx ny nz intensity``; names become attribute names).
+Reading accepts whitespace-, comma- or semicolon-separated numbers, comment lines starting
+with ``#`` or ``//``, a first line holding the point count (Leica .pts; checked against the
+rows), and a first line of column names (``x y z nx ny nz intensity``, quoted or not; names
+become attribute names). A UTF-8 byte-order mark is skipped.
 Columns 3..5 become ``"normals"`` when named nx ny nz or when every row is a unit vector; the
 other extra columns become attributes (``column_3``, ... without names).
 
@@ -34,12 +35,21 @@ def _is_number(token: str) -> bool:
     return True
 
 
+def _delimiter(line: str) -> str | None:
+    """";" or "," when the line has one (in that order: a ";" table may hold decimal commas),
+    else None (whitespace)."""
+    for candidate in (";", ","):
+        if candidate in line:
+            return candidate
+    return None
+
+
 def _layout(path: Path) -> tuple[int, str | None, list[str] | None, int | None]:
     """(lines to skip, delimiter, column names, declared point count) from the first lines."""
     with open(path, "rb") as handle:
         head = [handle.readline() for _ in range(_HEAD_LINES)]
     try:
-        lines = [line.decode("utf-8") for line in head]
+        lines = [line.decode("utf-8-sig" if i == 0 else "utf-8") for i, line in enumerate(head)]
     except UnicodeDecodeError as exc:
         raise PointCloudFileError(f"{path}: not a text file ({exc})") from exc
     index = 0
@@ -49,8 +59,7 @@ def _layout(path: Path) -> tuple[int, str | None, list[str] | None, int | None]:
     if index == len(lines) or not lines[index]:
         return index, None, None, None
     first = lines[index]
-    delimiter = "," if "," in first else None
-    tokens = [t.strip() for t in first.split(delimiter)]
+    tokens = [t.strip().strip("\"'") for t in first.split(_delimiter(first))]
     names: list[str] | None = None
     count: int | None = None
     if len(tokens) == 1 and tokens[0].isdigit():
@@ -59,9 +68,12 @@ def _layout(path: Path) -> tuple[int, str | None, list[str] | None, int | None]:
     elif tokens and not all(_is_number(t) for t in tokens):
         names = tokens
         index += 1
-    if count is not None and index < len(lines) and lines[index]:
-        delimiter = "," if "," in lines[index] else None
-    return index, delimiter, names, count
+    # The rows' own separator decides (a header may be written with another one).
+    rows_at = index
+    while rows_at < len(lines) and lines[rows_at].lstrip().startswith(_COMMENTS):
+        rows_at += 1
+    row = lines[rows_at] if rows_at < len(lines) and lines[rows_at].strip() else first
+    return index, _delimiter(row), names, count
 
 
 def read_xyz(path: Path) -> tuple[np.ndarray, Attributes]:
@@ -72,9 +84,10 @@ def read_xyz(path: Path) -> tuple[np.ndarray, Attributes]:
             # A file of comments or a header only is an empty cloud, not a warning.
             warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
             data = np.loadtxt(path, dtype=np.float64, comments=list(_COMMENTS),
-                              delimiter=delimiter, skiprows=skip, ndmin=2)
+                              delimiter=delimiter, encoding="utf-8-sig", skiprows=skip, ndmin=2)
     except ValueError as exc:
-        raise PointCloudFileError(f"{path}: not a table of numbers: {exc}") from exc
+        hint = " (decimal commas are not read)" if delimiter == ";" and "," in str(exc) else ""
+        raise PointCloudFileError(f"{path}: not a table of numbers: {exc}{hint}") from exc
     if data.size == 0:
         data = np.zeros((0, 3 if names is None else max(3, len(names))))
     if data.shape[1] < 3:
