@@ -218,6 +218,22 @@ def test_non_finite_points_get_nan_normals(tmp_path, model):
     assert np.isnan(normals[[3, 77]]).all() and np.isfinite(np.delete(normals, [3, 77], 0)).all()
 
 
+def test_an_empty_cloud_gives_an_empty_cloud_in_every_format(tmp_path, model, capsys):
+    """As LAS to LAS does (an empty tile of a batch is not an error); a few points still are."""
+    hsurf.write(tmp_path / "empty.ply", np.zeros((0, 3)))
+    for suffix in (".ply", ".xyz", ".csv", ".pcd", ".npy", ".las"):
+        out = tmp_path / f"out{suffix}"
+        assert run("normals", tmp_path / "empty.ply", "-o", out, "--model", model) == 0
+        assert "0 points" in capsys.readouterr().out
+        assert hsurf.read(out)[0].shape == (0, 3)
+    assert hsurf.read(tmp_path / "out.ply")[1]["normals"].shape == (0, 3)
+    hsurf.write(tmp_path / "few.ply", np.random.default_rng(0).normal(size=(P - 1, 3)))
+    assert run("normals", tmp_path / "few.ply", "-o", tmp_path / "few_out.ply",
+               "--model", model) == 2
+    assert "needs at least 16" in error_line(capsys)
+    assert not (tmp_path / "few_out.ply").exists()
+
+
 # --- errors: one line on stderr, exit code 2 --------------------------------------------------
 
 def test_missing_input(tmp_path, model, capsys):

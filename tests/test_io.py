@@ -57,17 +57,19 @@ def test_points_and_normals_round_trip(tmp_path, suffix):
     assert leftovers(tmp_path, path.name) == []
 
 
-@pytest.mark.parametrize("suffix", [".xyz", ".ply", ".pcd", ".npy", ".las"])
+@pytest.mark.parametrize("suffix", [".xyz", ".csv", ".pts", ".ply", ".pcd", ".npy", ".las"])
 def test_points_without_normals_and_empty_clouds(tmp_path, suffix):
     points, _ = cloud(50)
     hsurf.write(tmp_path / f"a{suffix}", points)
     back, attributes = hsurf.read(tmp_path / f"a{suffix}")
     assert "normals" not in attributes
     np.testing.assert_allclose(back, points, atol=1e-6)
-    if suffix != ".xyz":  # an empty text file is refused as empty
-        hsurf.write(tmp_path / f"e{suffix}", np.zeros((0, 3)))
-        empty, _ = hsurf.read(tmp_path / f"e{suffix}")
-        assert empty.shape == (0, 3)
+    # An empty cloud reads back as empty (text tables get a header line, not 0 bytes).
+    hsurf.write(tmp_path / f"e{suffix}", np.zeros((0, 3)))
+    empty, _ = hsurf.read(tmp_path / f"e{suffix}")
+    assert empty.shape == (0, 3)
+    hsurf.write(tmp_path / f"n{suffix}", np.zeros((0, 3)), np.zeros((0, 3), np.float32))
+    assert hsurf.read(tmp_path / f"n{suffix}")[0].shape == (0, 3)
 
 
 def test_float32_points_stay_float32_exact_in_ply_and_pcd(tmp_path):

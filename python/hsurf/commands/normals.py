@@ -197,6 +197,11 @@ def run(args: argparse.Namespace) -> int:
             f"{args.input}: {int((~finite).sum())} points have NaN or infinite coordinates, "
             f"which {args.output.suffix} cannot store; write .ply, .pcd, .xyz or .npy instead"
         )
+    if len(points) == 0:  # as for LAS to LAS: an empty cloud gives an empty cloud
+        io.write(args.output, points, np.zeros((0, 3), np.float32), attributes)
+        if not args.quiet:
+            print(f"0 points (an empty cloud) -> {args.output}")
+        return 0
     usable = points if finite.all() else points[finite]
     if len(usable) < engine.patch_size:
         raise InputError(

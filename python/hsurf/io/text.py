@@ -8,8 +8,9 @@ Columns 3..5 become ``"normals"`` when named nx ny nz or when every row is a uni
 other extra columns become attributes (``column_3``, ... without names).
 
 Writing gives ``x y z`` or ``x y z nx ny nz`` per line with values that read back exactly
-(shortest round-trip text; commas for .csv, a point-count first line for .pts); other
-attributes are not written (use .ply, .pcd, .las or .npy).
+(shortest round-trip text; commas for .csv, a point-count first line for .pts; an empty cloud
+gets a line of column names, so that it reads back as empty); other attributes are not
+written (use .ply, .pcd, .las or .npy).
 """
 
 from __future__ import annotations
@@ -117,6 +118,9 @@ def write_xyz(
     with open(path, "w", encoding="ascii") as handle:
         if suffix == ".pts":
             handle.write(f"{len(points)}\n")
+        elif len(points) == 0:  # a header, so that the file reads back as an empty cloud
+            names = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals is not None else [])
+            handle.write(("," if suffix == ".csv" else " ").join(names) + "\n")
         for start in range(0, len(points), _CHUNK):
             rows = slice(start, start + _CHUNK)
             columns = [points[rows, i] for i in range(3)]
