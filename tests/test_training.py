@@ -657,6 +657,42 @@ def test_second_ctrl_c_stops_at_once_without_saving(trained_run, tmp_path, monke
     assert (run / "checkpoint.pt").read_bytes() == saved
 
 
+def test_ctrl_c_during_validation_drops_it_and_saves(trained_run, tmp_path, monkeypatch,
+                                                    capsys):
+    """A validation takes minutes on a CPU: the first Ctrl-C must not wait for it."""
+    import os
+    import signal
+
+    from hsurf import cli
+    from hsurf.training import train as train_module
+    from hsurf.training.train import load_checkpoint
+
+    run = _copy_run(trained_run, tmp_path)
+    before = load_checkpoint(run / "checkpoint.pt")
+    original = train_module.evaluate
+    batches_after_signal = []
+
+    def evaluate(model, validation, device, batch_size=64, should_stop=None):
+        os.kill(os.getpid(), signal.SIGINT)
+
+        def counted() -> bool:
+            stop = should_stop()
+            batches_after_signal.append(not stop)
+            return stop
+
+        return original(model, validation, device, batch_size, should_stop=counted)
+
+    monkeypatch.setattr(train_module, "evaluate", evaluate)
+    assert cli.main(["train", "--run-dir", str(run), "--total-patches", "400", "--threads",
+                     "1", "--quiet"]) == 130
+    assert batches_after_signal == [False]  # stopped before its first batch
+    state = load_checkpoint(run / "checkpoint.pt")
+    assert state["patches_seen"] == 120  # the first validation point after 80, then no step
+    assert state["step"] == before["step"] + 5
+    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert not [r for r in records if r["kind"] == "validation" and r["patches_seen"] > 80]
+
+
 def test_train_refuses_what_it_would_silently_get_wrong(trained_run, tmp_path, capsys):
     from hsurf import cli
 

@@ -33,6 +33,7 @@ import pickle
 import platform
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,39 +138,49 @@ def hardware_description(device: torch.device) -> str:
     return f"{cpu_model_name()}, {torch.get_num_threads()} threads"
 
 
+class ValidationStoppedError(Exception):
+    """:func:`evaluate` was told to stop between two batches."""
+
+
 @torch.no_grad()
 def evaluate(model: HSurfNet, validation: ValidationSet, device: torch.device,
-             batch_size: int = 64) -> dict[str, float]:
+             batch_size: int = 64,
+             should_stop: Callable[[], bool] | None = None) -> dict[str, float]:
     """Unoriented angle RMSE (degrees) per variant, and of the patch's PCA axis for reference;
     with point normals in `validation`, also of the point head over each patch's M nearest
     points (``points:`` keys, every point counting alike) and the same errors weighted as fast
     mode's merge weighs each prediction (``points_merged:`` keys: weight exp(-2 (d/r)^2), d the
-    point's distance to the seed, r the M-th point's). One forward pass per batch serves all."""
+    point's distance to the seed, r the M-th point's). One forward pass per batch serves all.
+    Raises ValidationStoppedError when `should_stop()` is true before a batch."""
     was_training = model.training
     model.eval()
     out: dict[str, float] = {}
     points: dict[str, float] = {}
-    for name, (patches, normals) in validation.variants.items():
-        preds, point_preds = [], []
-        for start in range(0, len(patches), batch_size):
-            chunk = torch.from_numpy(patches[start:start + batch_size]).to(device)
-            outputs = model(chunk)
-            preds.append(outputs[0].float().cpu().numpy())
+    try:
+        for name, (patches, normals) in validation.variants.items():
+            preds, point_preds = [], []
+            for start in range(0, len(patches), batch_size):
+                if should_stop is not None and should_stop():
+                    raise ValidationStoppedError
+                chunk = torch.from_numpy(patches[start:start + batch_size]).to(device)
+                outputs = model(chunk)
+                preds.append(outputs[0].float().cpu().numpy())
+                if validation.point_normals:
+                    point_preds.append(outputs[2].float().cpu().numpy())
+            out[name] = _rmse_degrees(np.concatenate(preds), normals)
+            pca = np.degrees(np.arccos(np.clip(np.abs(normals[:, 2]), 0, 1)))
+            out[f"pca_patch:{name}"] = float(np.sqrt(np.mean(pca**2)))
             if validation.point_normals:
-                point_preds.append(outputs[2].float().cpu().numpy())
-        out[name] = _rmse_degrees(np.concatenate(preds), normals)
-        pca = np.degrees(np.arccos(np.clip(np.abs(normals[:, 2]), 0, 1)))
-        out[f"pca_patch:{name}"] = float(np.sqrt(np.mean(pca**2)))
-        if validation.point_normals:
-            truth = validation.point_normals[name]
-            errors = _angles_degrees(np.concatenate(point_preds), truth)
-            points[f"points:{name}"] = float(np.sqrt(np.mean(errors**2)))
-            weights = merge_weights(patches[:, :truth.shape[1]])
-            points[f"points_merged:{name}"] = float(np.sqrt(np.sum(weights * errors**2)
-                                                            / np.sum(weights)))
+                truth = validation.point_normals[name]
+                errors = _angles_degrees(np.concatenate(point_preds), truth)
+                points[f"points:{name}"] = float(np.sqrt(np.mean(errors**2)))
+                weights = merge_weights(patches[:, :truth.shape[1]])
+                points[f"points_merged:{name}"] = float(np.sqrt(np.sum(weights * errors**2)
+                                                                / np.sum(weights)))
+    finally:
+        model.train(was_training)
     out["average"] = float(np.mean([out[name] for name in validation.variants]))
     out.update(points)
-    model.train(was_training)
     return out
 
 
@@ -348,18 +359,28 @@ class Trainer:
             handle.write(json.dumps(record) + "\n")
 
     def validate(self) -> dict[str, float]:
+        """Scores the validation split (and the weight average), logs and returns the record's
+        metrics; {} when :meth:`request_stop` came in the middle (nothing is logged then)."""
         if self._validation is None:
             self._validation = build_validation_set(
                 self.data_config, self.model_config.patch_size,
                 point_normals=self.model_config.num_out if self.model_config.point_head else 0)
-        metrics = evaluate(self.model, self._validation, self.device)
-        if self.average is not None:
-            if self._average_model is None:
-                self._average_model = HSurfNet(self.model_config).to(self.device)
-            self._average_model.load_state_dict(self.average)
-            scores = evaluate(self._average_model, self._validation, self.device)
-            metrics.update({f"average:{k}": v for k, v in scores.items()
-                            if not k.startswith("pca_patch:")})
+
+        def stop() -> bool:
+            return self._stop_requested
+
+        try:
+            metrics = evaluate(self.model, self._validation, self.device, should_stop=stop)
+            if self.average is not None:
+                if self._average_model is None:
+                    self._average_model = HSurfNet(self.model_config).to(self.device)
+                self._average_model.load_state_dict(self.average)
+                scores = evaluate(self._average_model, self._validation, self.device,
+                                  should_stop=stop)
+                metrics.update({f"average:{k}": v for k, v in scores.items()
+                                if not k.startswith("pca_patch:")})
+        except ValidationStoppedError:  # a stop request (Ctrl-C): no record; the run saves
+            return {}
         record = {"kind": "validation", "step": self.step, "patches_seen": self.patches_seen,
                   "patch_size": self.model_config.patch_size,
                   "wall_seconds": round(self.wall_seconds, 1), **metrics}
@@ -368,7 +389,8 @@ class Trainer:
         return metrics
 
     def request_stop(self) -> None:
-        """Makes :meth:`train` stop after the step in progress (safe from a signal handler)."""
+        """Makes :meth:`train` stop after the step in progress, or drop a validation in
+        progress (safe from a signal handler)."""
         self._stop_requested = True
 
     @property
@@ -448,7 +470,10 @@ class Trainer:
                               "lr": learning_rate(cfg, self.patches_seen),
                               "wall_seconds": round(self.wall_seconds, 1)})
                 if self.patches_seen >= next_val:
-                    metrics = self.validate()
+                    scores = self.validate()
+                    if not scores:  # stopped in the middle
+                        break
+                    metrics = scores
                     next_val += cfg.val_every_patches
                     if bar is not None:
                         bar.write(f"step {self.step}: validation RMSE " + ", ".join(
