@@ -247,11 +247,35 @@ def test_a_tile_that_always_fails_is_reported_and_the_others_complete(data, clie
     failed = {f.input.name: f for f in summary.failed}
     assert sorted(failed) == ["garbage.las", "truncated.las"]
     assert "cannot read the LAS header" in failed["garbage.las"].error
-    assert "PointCloudFileError" in failed["truncated.las"].error
-    assert "truncated.las" in failed["truncated.las"].error
-    assert failed["truncated.las"].attempts == 2 and failed["truncated.las"].traceback
+    # Shorter than its header's points: refused when indexed, so no task reads it.
+    assert "truncated.las: truncated or lying header" in failed["truncated.las"].error
+    assert failed["truncated.las"].attempts == 1
     assert not (out / "truncated.las").exists() and not (out / "garbage.las").exists()
     assert_equals_reference(data, out, TILES)
+
+
+def test_a_neighbour_that_cannot_be_read_fails_the_tiles_that_need_it(data, tmp_path):
+    """Its halo points would be missing: the tile fails naming it, tiles far away complete."""
+    import shutil
+    import struct
+
+    tiles = tmp_path / "tiles"
+    shutil.copytree(data.tiles, tiles)
+    bad = tiles / "autzen_1.las"
+    raw = bytearray(bad.read_bytes())
+    max_x, min_x = struct.unpack_from("<2d", raw, 179)
+    struct.pack_into("<d", raw, 179, max_x - 0.5 * (max_x - min_x))  # points beyond max x
+    bad.write_bytes(bytes(raw))
+    far = tmp_path / "far"
+    far.mkdir()
+    shutil.copy(shared_data("las", "vegetation_1_3.las"), far / "far.las")
+    summary = process_tiles([tiles, far], tmp_path / "out", model=data.model, workers=2,
+                            memory_budget_mb=BUDGET, retries=0)
+    failed = {f.input.name: f.error for f in summary.failed}
+    assert "autzen_1.las: points lie outside the header's bounds" in failed.pop("autzen_1.las")
+    assert failed and all("a neighbouring file" in e and "autzen_1.las" in e
+                          for e in failed.values())
+    assert "far.las" in {r.input.name for r in summary.done}
 
 
 def test_local_pool_splits_one_huge_file_survives_a_killed_process(data, tmp_path):
@@ -328,6 +352,27 @@ def test_cli_argument_errors(data, tmp_path, capsys):
         process_tiles([src, data.tiles / "simple.las"], tmp_path / "o", model=data.model)
     with pytest.raises(hsurf.InputError, match="holds this input"):
         process_tiles(data.tiles / "simple.las", data.tiles, model=data.model)
+    # The same folder through a link: its inputs would be overwritten by their outputs.
+    (tmp_path / "link").symlink_to(data.tiles, target_is_directory=True)
+    with pytest.raises(hsurf.InputError, match="holds this input"):
+        process_tiles(tmp_path / "link", data.tiles, model=data.model)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    (tmp_path / "a_file").write_text("")
+    checks = [
+        (["-o", str(tmp_path / "a_file")], "not a folder"),
+        (["--orient", "none", "--viewpoint=1,2,3"], "--viewpoint is only used"),
+        (["--memory-budget", "1"], "leaves nothing beside the read/write chunks"),
+    ]
+    for extra, message in checks:
+        assert cli.main(["normals", str(data.tiles), "-o", str(tmp_path / "o"), "--model",
+                         str(data.model)] + extra) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["a_file"])
+    # One LAS file to another: a viewpoint is not ignored either.
+    for orient in ("none", "mst"):
+        assert cli.main(["normals", str(src), "-o", str(tmp_path / "o.las"), "--model",
+                         str(data.model), "--orient", orient, "--viewpoint=1,2,3"]) == 2
+        assert "--viewpoint is only used" in capsys.readouterr().err
 
 
 def test_independent_files_ignore_their_neighbours(data, client, tmp_path):

@@ -153,6 +153,34 @@ def test_outliers_and_a_tight_budget_take_wider_and_streamed_regions(engine, mon
     check_exact(points, tiled, engine.estimate(points), spy.sets, max_share=None)
 
 
+@pytest.mark.parametrize("clump", ["copies", "rounded"])
+def test_clumps_denser_than_the_budget_finish_and_stay_exact(engine, monkeypatch, clump):
+    """4,000 copies of one point, or a clump of 6,000 points 1 mm wide rounded to 0.1 mm (many
+    copies) beside one far outlier: regions narrowed to a margin of 0 and queries whose P
+    nearest leave them out (ties go to lower indices) used to loop forever or fail."""
+    import signal
+
+    def hang(*_):
+        raise TimeoutError("estimate_tiled did not finish in 120 s")
+
+    gen = np.random.default_rng(3)
+    ground = np.column_stack([gen.uniform(0, 100, (12000, 2)), 0.01 * gen.normal(size=12000)])
+    if clump == "copies":
+        points = np.vstack([ground, np.tile([[20.0, 70.0, 0.0]], (4000, 1))])
+    else:
+        dense = np.round(gen.normal(0, 0.001, (6000, 3)) + [50, 50, 0], 4)
+        points = np.vstack([ground, dense, [[1e4, 1e4, 0.0]]])
+    spy = NeighbourSpy(monkeypatch)
+    previous = signal.signal(signal.SIGALRM, hang)
+    signal.alarm(120)
+    try:
+        tiled = estimate_tiled(engine, points, memory_budget_mb=1)  # about 2,600 points a cloud
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    check_exact(points, tiled, engine.estimate(points), spy.sets, max_share=None)
+
+
 def test_estimate_tiled_input_checks(engine):
     assert estimate_tiled(engine, np.zeros((0, 3))).shape == (0, 3)
     with pytest.raises(hsurf.InputError, match="patch size"):
@@ -290,8 +318,11 @@ def test_bad_arguments(engine, tmp_path):
         process_las(src, tmp_path / "o.ply", engine)
     with pytest.raises(hsurf.InputError, match="orient"):
         process_las(src, tmp_path / "o.las", engine, orient="outward")
+    for orient in (None, "mst"):  # a viewpoint is not silently ignored
+        with pytest.raises(hsurf.InputError, match="viewpoint is only used"):
+            process_las(src, tmp_path / "o.las", engine, orient=orient, viewpoint=(1, 2, 3))
     (tmp_path / "text.las").write_text("not a LAS file")
-    with pytest.raises(hsurf.PointCloudFileError, match="cannot read"):
+    with pytest.raises(hsurf.PointCloudFileError, match="not a readable LAS/LAZ file"):
         process_las(tmp_path / "text.las", tmp_path / "o.las", engine)
     from hsurf.testing import constant_normal_model
 

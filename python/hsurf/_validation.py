@@ -137,3 +137,13 @@ def as_viewpoint(viewpoint: object) -> np.ndarray:
     if vp.shape != (3,) or not np.isfinite(vp).all():
         raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
     return vp
+
+
+def viewpoint_for(orient: str | None, viewpoint: object) -> np.ndarray | None:
+    """The (3,) float64 `viewpoint` (default the origin) for ``orient="viewpoint"``, else None;
+    InputError for a viewpoint given with another `orient` (it would be ignored)."""
+    if orient == "viewpoint":
+        return as_viewpoint(viewpoint)
+    if viewpoint is not None:
+        raise InputError(f"viewpoint is only used by orient='viewpoint', not orient={orient!r}")
+    return None

@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from . import scene
-from ._validation import as_viewpoint, check_mode
+from ._validation import check_mode, viewpoint_for
 from .engine import (
     DEFAULT_FAST_SMOOTHING,
     DEFAULT_FAST_SMOOTHING_FIT,
@@ -74,6 +74,7 @@ from .engine import (
     Engine,
 )
 from .errors import InputError, ModelError, PointCloudFileError
+from .io import las as las_io
 from .io.atomic import atomic_output, temporary_prefix
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
@@ -254,15 +255,22 @@ def process_tiles(
     _check_names(paths, out)
     if not out.parent.is_dir():
         raise PointCloudFileError(f"{out}: the parent folder {out.parent} does not exist")
+    if out.exists() and not out.is_dir():
+        raise PointCloudFileError(f"{out}: not a folder (the output of tiles is a folder)")
+    # Everything that can be checked on the client is, before the output folder is touched:
+    # the model (and mode, coverage, smoothing), the headers, and the budget for them.
+    data, engine = _load_model(model, mode, fast_coverage, fast_smoothing, fast_smoothing_min,
+                               float(memory_budget_mb) / 4)
+    mode, fast_coverage = engine.mode, engine.fast_coverage
+    options["mode"] = mode
+    files, failed = _build_index(paths)
+    if files:
+        _budget({"memory_budget_mb": float(memory_budget_mb)}, engine, files)
     out.mkdir(exist_ok=True)
     work = out / WORK_FOLDER
     for sub in ("done", "parts"):
         (work / sub).mkdir(parents=True, exist_ok=True)
-    model_ref, mode, fast_coverage = _model_reference(model, work, mode, fast_coverage,
-                                                      fast_smoothing, fast_smoothing_min)
-    options["mode"] = mode
-
-    files, failed = _build_index(paths)
+    model_ref = _model_reference(model, data, work)
     run_dir = work / f"run-{uuid.uuid4().hex[:12]}"
     run_dir.mkdir()
     scratch = Path(scratch_dir).resolve() if scratch_dir is not None else run_dir
@@ -325,14 +333,15 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                          "support orient=None or 'viewpoint'")
     if orient not in (None, "none", "viewpoint"):
         raise InputError(f"orient must be None or 'viewpoint', not {orient!r}")
-    vp = as_viewpoint(viewpoint) if orient == "viewpoint" else None
+    vp = viewpoint_for(orient, viewpoint)
     return {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
 
 
 def _check_names(paths: list[Path], out: Path) -> None:
     names: dict[str, Path] = {}
     for path in paths:
-        if path.parent == out:
+        # Through links too: a linked folder, or a link to a file in the output folder.
+        if out in (path.parent.resolve(), path.resolve().parent):
             raise InputError(f"{path}: the output folder {out} holds this input; choose "
                              "another output folder")
         if path.name in names:
@@ -341,14 +350,11 @@ def _check_names(paths: list[Path], out: Path) -> None:
         names[path.name] = path
 
 
-def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
-                     mode: str, fast_coverage: int | None = None,
-                     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
-                     fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
-                     ) -> tuple[dict[str, Any], str, int]:
-    """``{"path": str | None, "sha256": hex}``, the mode `mode` resolves to for this model
-    ("auto" becomes "fast" or "per-point") and the fast coverage (None: the Engine's default
-    for it); validates the model (and `mode`) on the client."""
+def _load_model(model: str | os.PathLike[str] | bytes | None, mode: str,
+                fast_coverage: int | None, fast_smoothing: int, fast_smoothing_min: int,
+                engine_budget_mb: float) -> tuple[bytes, Engine]:
+    """The model's bytes and an Engine of it configured as the tasks' (budget included):
+    a bad model, mode, coverage or smoothing fails here, once, on the client."""
     from .models import default_model_path
 
     if isinstance(model, (bytes, bytearray, memoryview)):
@@ -359,10 +365,16 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
             data = source.read_bytes()
         except OSError as exc:
             raise ModelError(f"{source}: cannot read the model: {exc}") from exc
-    # A bad model (or mode, coverage or smoothing) fails here, once.
-    engine = Engine(data, threads=1, memory_budget_mb=16, mode=mode,
+    engine = Engine(data, threads=1, memory_budget_mb=engine_budget_mb, mode=mode,
                     fast_coverage=fast_coverage, fast_smoothing=fast_smoothing,
                     fast_smoothing_min=fast_smoothing_min)
+    return data, engine
+
+
+def _model_reference(model: str | os.PathLike[str] | bytes | None, data: bytes,
+                     work: Path) -> dict[str, Any]:
+    """``{"path": str | None, "sha256": hex}`` of the model whose bytes are `data`: its path,
+    None for the shipped model, or a copy in `work` when it was given as bytes."""
     digest = hashlib.sha256(data).hexdigest()
     if model is None:
         path = None  # each worker's own shipped model, checked against the hash
@@ -374,7 +386,7 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, work: Path,
         path = str(shipped)
     else:
         path = str(Path(model).resolve())
-    return {"path": path, "sha256": digest}, engine.mode, engine.fast_coverage
+    return {"path": path, "sha256": digest}
 
 
 def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFailure]]:
@@ -384,8 +396,11 @@ def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFail
     offset = 0
     for path in paths:
         try:
+            las_io.check_record_counts(path)
             with laspy.open(path) as reader:
                 header = reader.header
+                # A truncated uncompressed file fails here, not in its neighbours' tasks.
+                las_io.check_point_data(path, header)
                 n = int(header.point_count)
                 lo, hi = np.asarray(header.mins, float), np.asarray(header.maxs, float)
                 scales = np.abs(np.asarray(header.scales, float))
@@ -1025,10 +1040,8 @@ def _budget(context: dict[str, Any], engine: Engine, files: list[dict[str, Any]]
             ) -> tuple[int, int, int]:
     """(chunk points, cloud limit, block bytes) within the task's budget, as process_las."""
     budget = context["memory_budget_mb"] * 2**20
-    record = max(f["record"] for f in files)
-    io_bytes = min(64 * 2**20, budget / 8)
-    chunk_points = int(np.clip(io_bytes // (2 * record + 128), 10_000, 1_000_000))
-    limit = scene._cloud_limit(engine, budget - chunk_points * (2 * record + 128))
+    chunk_points, chunk_bytes = scene.io_chunks(budget, max(f["record"] for f in files))
+    limit = scene._cloud_limit(engine, budget - chunk_bytes)
     return chunk_points, limit, scene._block_bytes(budget)
 
 
@@ -1106,32 +1119,41 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
                 raise PointCloudFileError(f"{path}: the file changed during the run")
             read[str(path)] = f["stat"]
             done = 0
-            for chunk in scene._chunks(laspy, path, chunk_points):
-                xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
-                                np.asarray(chunk.z)], axis=1)
-                idx = np.arange(f["offset"] + done, f["offset"] + done + len(xyz),
-                                dtype=np.int64)
-                done += len(xyz)
-                if not (np.all(xyz >= b[:3]) and np.all(xyz <= b[3:])):
-                    raise PointCloudFileError(
-                        f"{path}: points lie outside the header's bounds; rewrite the header "
-                        "(e.g. with laspy or PDAL) so that the tiles' halos can be found")
-                keep = ((xyz[:, 0] >= box[0]) & (xyz[:, 0] <= box[2])
-                        & (xyz[:, 1] >= box[1]) & (xyz[:, 1] <= box[3]))
+            try:
+                for chunk in scene._chunks(laspy, path, chunk_points):
+                    xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
+                                    np.asarray(chunk.z)], axis=1)
+                    idx = np.arange(f["offset"] + done, f["offset"] + done + len(xyz),
+                                    dtype=np.int64)
+                    done += len(xyz)
+                    if not (np.all(xyz >= b[:3]) and np.all(xyz <= b[3:])):
+                        raise PointCloudFileError(
+                            f"{path}: points lie outside the header's bounds; rewrite the "
+                            "header (e.g. with laspy or PDAL) so that the tiles' halos can be "
+                            "found")
+                    keep = ((xyz[:, 0] >= box[0]) & (xyz[:, 0] <= box[2])
+                            & (xyz[:, 1] >= box[1]) & (xyz[:, 1] <= box[3]))
+                    if i == unit.file:
+                        is_core = unit.is_core(xyz, idx)
+                        core += int(is_core.sum())
+                        keep |= is_core
+                    if keep.any():
+                        records = np.empty(int(keep.sum()), dtype=scene._RECORD)
+                        records["xyz"], records["idx"] = xyz[keep], idx[keep]
+                        records.tofile(out)
+                        lo = np.minimum(lo, records["xyz"].min(axis=0))
+                        hi = np.maximum(hi, records["xyz"].max(axis=0))
+                        count += len(records)
+                if done != f["points"]:
+                    raise PointCloudFileError(f"{path}: the header says {f['points']} points, "
+                                              f"the file holds {done}")
+            except (PointCloudFileError, *las_io.read_errors(laspy)) as exc:
                 if i == unit.file:
-                    is_core = unit.is_core(xyz, idx)
-                    core += int(is_core.sum())
-                    keep |= is_core
-                if keep.any():
-                    records = np.empty(int(keep.sum()), dtype=scene._RECORD)
-                    records["xyz"], records["idx"] = xyz[keep], idx[keep]
-                    records.tofile(out)
-                    lo = np.minimum(lo, records["xyz"].min(axis=0))
-                    hi = np.maximum(hi, records["xyz"].max(axis=0))
-                    count += len(records)
-            if done != f["points"]:
-                raise PointCloudFileError(f"{path}: the header says {f['points']} points, the "
-                                          f"file holds {done}")
+                    raise
+                # Without this neighbour the halo is not exact: the tile fails, naming it.
+                raise PointCloudFileError(
+                    "a neighbouring file that this tile's halo needs cannot be read: "
+                    f"{_describe(exc)} (fix that file, or run with --independent)") from exc
 
     def pieces() -> Iterator[np.ndarray]:
         with open(spill, "rb") as f:

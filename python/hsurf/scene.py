@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points, as_viewpoint, check_memory_budget, is_int
+from ._validation import as_points, check_memory_budget, is_int, viewpoint_for
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
@@ -190,7 +190,7 @@ def process_las(
         raise PointCloudFileError(f"{dst}: the output folder {folder} does not exist")
     if orient not in (None, "none", "viewpoint", "mst"):
         raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
-    vp = _checked_viewpoint(orient, viewpoint)
+    vp = viewpoint_for(orient, viewpoint)
 
     budget = check_memory_budget(memory_budget_mb) * 2**20
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
@@ -205,17 +205,7 @@ def process_las(
             f"more than the memory budget ({memory_budget_mb} MiB); raise the budget or use "
             "orient='viewpoint'"
         )
-    record = int(header.point_format.size)
-    if chunk_points is None:
-        io_bytes = min(64 * 2**20, budget / 8)
-        chunk_points = int(np.clip(io_bytes // (2 * record + 128), 10_000, 1_000_000))
-    chunk_bytes = int(chunk_points) * (2 * record + 128)
-    if chunk_bytes >= budget:
-        raise InputError(
-            f"the memory budget ({memory_budget_mb} MiB) leaves nothing beside the read/write "
-            f"chunks of {chunk_points} points ({chunk_bytes / 2**20:.1f} MiB); raise "
-            "memory_budget_mb or lower chunk_points"
-        )
+    chunk_points, chunk_bytes = io_chunks(budget, int(header.point_format.size), chunk_points)
     limit = _cloud_limit(engine, budget - chunk_bytes)
     block = _block_bytes(budget)
 
@@ -273,6 +263,24 @@ def _engine_batch_bytes(engine: Engine) -> int:
     return engine.batch_size * (per_patch + p * 3 * 4 * 2 + 64)
 
 
+def io_chunks(budget_bytes: float, record: int, chunk_points: int | None = None
+              ) -> tuple[int, int]:
+    """(points, bytes) of one LAS read/write chunk of `record`-byte points within the budget:
+    `chunk_points`, or by default an eighth of the budget up to 64 MiB (10k to 1M points).
+    InputError when the chunks would leave nothing of the budget."""
+    if chunk_points is None:
+        io_bytes = min(64 * 2**20, budget_bytes / 8)
+        chunk_points = int(np.clip(io_bytes // (2 * record + 128), 10_000, 1_000_000))
+    chunk_bytes = int(chunk_points) * (2 * record + 128)
+    if chunk_bytes >= budget_bytes:
+        raise InputError(
+            f"the memory budget ({budget_bytes / 2**20:g} MiB) leaves nothing beside the "
+            f"read/write chunks of {chunk_points} points ({chunk_bytes / 2**20:.1f} MiB); "
+            "raise memory_budget_mb or lower chunk_points"
+        )
+    return int(chunk_points), chunk_bytes
+
+
 def _cloud_limit(engine: Engine, budget_bytes: float, strict: bool = True) -> int:
     """Most points one tile cloud may hold within `budget_bytes`, after the engine's batch.
 
@@ -295,11 +303,6 @@ def _cloud_limit(engine: Engine, budget_bytes: float, strict: bool = True) -> in
 def _block_bytes(budget_bytes: float) -> int:
     """Bytes for one read, kNN or write block: a small share of the budget."""
     return int(max(1 << 20, budget_bytes // _BLOCK_SHARE))
-
-
-def _checked_viewpoint(orient: str | None, viewpoint: object) -> np.ndarray | None:
-    """The (3,) float64 `viewpoint` (default the origin) for ``orient="viewpoint"``, else None."""
-    return as_viewpoint(viewpoint) if orient == "viewpoint" else None
 
 
 def _check_count(engine: Engine, n: int, source: Path | None = None) -> None:
@@ -561,7 +564,8 @@ class _Runner:
         """Estimates queries (points, original indices) with regions grown until exact.
 
         A region over the budget is handled by narrowing it (when the queries' own box is
-        small enough), else by splitting the queries, and for a single query by streaming.
+        small enough), else by splitting the queries, and for a single query (or copies of one
+        point) by streaming.
         """
         # Entries: queries, their original indices, margin, whether the region is bounded in
         # z, whether an over-budget region may be narrowed.
@@ -577,7 +581,7 @@ class _Runner:
                 if may_narrow and within[0] <= self.limit // 2:
                     k = int(np.flatnonzero(within <= self.limit)[-1])
                     stack.append((qxyz, qidx, float(edges[k]), in_z, False))
-                elif len(qidx) > 1:
+                elif len(qidx) > 1 and _extent(qxyz) > 0:
                     stack += _halves(qxyz, qidx, margin, in_z)
                 else:
                     self._solve_single(qxyz, qidx, region, margin, in_z, stack)
@@ -586,7 +590,7 @@ class _Runner:
             if len(pidx) < self.p:
                 if covers:
                     raise InputError(f"fewer than {self.p} points in the scene")
-                stack.append((qxyz, qidx, 2.0 * margin + _extent(qxyz), in_z, may_narrow))
+                stack.append((qxyz, qidx, self._wider(margin, qxyz), in_z, may_narrow))
                 continue
             cloud = Cloud(pxyz, threads=self.engine.threads)
             pos = np.searchsorted(pidx, qidx)
@@ -612,6 +616,13 @@ class _Runner:
                 # After a narrowed region failed, an over-budget retry splits instead.
                 stack.append((qxyz[bad], qidx[bad], new_margin, True, may_narrow))
 
+    def _wider(self, margin: float, qxyz: np.ndarray) -> float:
+        """A margin strictly larger than `margin`, even from 0 (a narrowed region) around a
+        single query or coincident queries (extent 0): at least the tile's voxel side, or a
+        millionth of the scene's extent."""
+        floor = max(self.voxel, 1e-6 * _extent(self.bbox.reshape(2, 3)))
+        return max(2.0 * margin + _extent(qxyz), floor)
+
     def _margin_counts(self, qxyz: np.ndarray, region: np.ndarray, margin: float,
                        in_z: bool, bins: int = 64) -> tuple[np.ndarray, np.ndarray]:
         """(bins + 1,) margins m_k = k margin / bins and the points in the region of each."""
@@ -628,7 +639,11 @@ class _Runner:
 
     def _solve_single(self, qxyz: np.ndarray, qidx: np.ndarray, region: np.ndarray,
                       margin: float, in_z: bool, stack: list) -> None:
-        """One query whose region is over the budget: its P nearest by streaming the region."""
+        """One query, or copies of one point, whose region is over the budget: their P nearest
+        by streaming the region. Copies share their P nearest (the same distances, ties by
+        index), so one stream serves them all."""
+        order = np.argsort(qidx, kind="stable")
+        qxyz, qidx = qxyz[order], qidx[order]
         best_xyz, best_idx = qxyz, qidx
         for xyz, idx in self._region_pieces(region):
             keep = ~np.isin(idx, best_idx)
@@ -640,8 +655,11 @@ class _Runner:
                 best_xyz, best_idx = cand_xyz, cand_idx
                 continue
             cloud = Cloud(cand_xyz, threads=self.engine.threads)
-            nb, _ = cloud.knn(np.searchsorted(cand_idx, qidx), self.p)
-            chosen = np.sort(nb[0])
+            at = np.searchsorted(cand_idx, qidx)
+            nb, _ = cloud.knn(at[:1], self.p)
+            # The queries stay candidates: with more than P copies, ties go to lower indices
+            # and the P nearest need not include a query (the final kNN ranks them the same).
+            chosen = np.union1d(nb[0], at)
             best_xyz, best_idx = cand_xyz[chosen], cand_idx[chosen]
         rp = float(np.sqrt(((best_xyz - qxyz[0]) ** 2).sum(axis=1)).max())
         slack = 1e-6 * (_extent(best_xyz) + rp)
@@ -649,9 +667,10 @@ class _Runner:
             cloud = Cloud(best_xyz, threads=self.engine.threads)
             self._emit(qidx, self._estimate(cloud, np.searchsorted(best_idx, qidx), best_idx))
         else:
-            self.recomputed += 1
-            wider = _RETRY_MARGIN * (rp + slack) if len(best_idx) >= self.p else 2.0 * margin
-            stack.append((qxyz, qidx, wider, True, False))
+            self.recomputed += len(qidx)
+            wider = (_RETRY_MARGIN * (rp + slack) if len(best_idx) >= self.p
+                     else self._wider(margin, qxyz))
+            stack.append((qxyz, qidx, max(wider, self._wider(0.0, qxyz)), True, False))
 
     def _estimate(self, cloud: Cloud, pos: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """Normals of cloud points `pos`; `ids` (n,) are the cloud's original indices."""

@@ -253,6 +253,18 @@ def _resolve_mode(args: argparse.Namespace, has_fast_mode: bool) -> str:
     return args.mode
 
 
+def _las_orientation(args: argparse.Namespace, what: str) -> str:
+    """The orientation method of a LAS run (LAS files state no sensor position)."""
+    from ..errors import InputError
+
+    method = args.orient or ("viewpoint" if args.viewpoint is not None else "none")
+    if args.viewpoint is not None and method != "viewpoint":
+        raise InputError(f"--viewpoint is only used by --orient viewpoint, not --orient {method}")
+    if method == "viewpoint" and args.viewpoint is None:
+        raise InputError(f"--orient viewpoint needs --viewpoint X,Y,Z for {what}")
+    return method
+
+
 def _run_las(args: argparse.Namespace) -> int:
     """LAS/LAZ to LAS/LAZ out of core (hsurf.scene.process_las), every dimension kept."""
     from .. import io
@@ -260,11 +272,7 @@ def _run_las(args: argparse.Namespace) -> int:
 
     if not args.input.is_file():
         raise io.PointCloudFileError(f"{args.input}: no such file")
-    method = args.orient or ("viewpoint" if args.viewpoint is not None else "none")
-    if method == "viewpoint" and args.viewpoint is None:
-        from ..errors import InputError
-
-        raise InputError(f"--orient viewpoint needs --viewpoint X,Y,Z for {args.input}")
+    method = _las_orientation(args, str(args.input))
     engine = _engine(args)
     show = not args.quiet and sys.stderr.isatty()
     start = time.perf_counter()
@@ -294,9 +302,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
         raise InputError("--batch-size is not used for tiles; --memory-budget sizes batches")
     if args.output.suffix.lower() in (".las", ".laz") and not args.output.is_dir():
         raise InputError(f"{args.output}: with tiles, -o names the output folder")
-    method = args.orient or ("viewpoint" if args.viewpoint is not None else "none")
-    if method == "viewpoint" and args.viewpoint is None:
-        raise InputError("--orient viewpoint needs --viewpoint X,Y,Z for tiles")
+    method = _las_orientation(args, "tiles")
     inputs = find_inputs(args.input)
     mode = args.mode
     if mode == "fast":  # --fast with a model without a point head: per-point, with a note
