@@ -364,10 +364,13 @@ def test_interrupted_or_failing_write_leaves_nothing(tmp_path, model, sphere, mo
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx", "sphere.xyz"]
 
 
-@pytest.mark.parametrize("parent_blocks", [False, True], ids=["plain", "parent-blocks-sigint"])
-def test_real_sigint_exits_130_without_output(tmp_path, parent_blocks):
+@pytest.mark.parametrize("parent_blocks, terminate", [(False, False), (True, False),
+                                                      (False, True)],
+                         ids=["plain", "parent-blocks-sigint", "sigterm"])
+def test_real_sigint_exits_130_without_output(tmp_path, parent_blocks, terminate):
     """A real Ctrl-C (SIGINT) to a running ``hsurf normals`` on a scan of a few 100k points;
-    also when the parent had SIGINT blocked (a child inherits the signal mask)."""
+    also when the parent had SIGINT blocked (a child inherits the signal mask), and SIGTERM
+    (a batch system's stop: exit 143, cleaned up the same way)."""
     import signal
     import time
 
@@ -388,8 +391,14 @@ def test_real_sigint_exits_130_without_output(tmp_path, parent_blocks):
     finally:
         if parent_blocks and not blocked_here:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
-    time.sleep(4.0)  # reading the LAZ and starting the engine take about a second or two
-    process.send_signal(signal.SIGINT)
+    # The run has started once process_las made its temporary folder beside the output.
+    deadline = time.monotonic() + 60
+    while not any(tmp_path.iterdir()) and process.poll() is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    sent = signal.SIGTERM if terminate else signal.SIGINT
+    process.send_signal(sent)
     try:
         _, err = process.communicate(timeout=60)
     except subprocess.TimeoutExpired:
@@ -399,10 +408,9 @@ def test_real_sigint_exits_130_without_output(tmp_path, parent_blocks):
                     f"{blocked_here}); the child's stacks:\n{err[-6000:]}")
     if process.returncode == 0:
         pytest.skip("the run finished before the signal arrived (a fast machine)")
-    if process.returncode == -signal.SIGINT:
-        pytest.skip("the signal arrived while Python was still starting (a slow machine)")
-    assert process.returncode == 130, err
-    assert "interrupted" in err
+    assert process.returncode != -sent, "the signal was not handled"
+    assert process.returncode == (143 if terminate else 130), err
+    assert ("terminated" if terminate else "interrupted") in err
     assert list(tmp_path.iterdir()) == []
 
 

@@ -32,15 +32,36 @@ def _accept_ctrl_c() -> None:
             pass
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (a batch system's or `kill`'s stop), raised as an interrupt so that partial
+    outputs and temporary files are removed on the way out, as for Ctrl-C."""
+
+
+def _terminate_like_ctrl_c() -> None:
+    import signal
+
+    def terminated(signum: int, frame: object) -> None:
+        raise _Terminated
+
+    try:
+        signal.signal(signal.SIGTERM, terminated)
+    except ValueError:  # not the main thread
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as the `hsurf` program, not called from Python
         _accept_ctrl_c()
+        _terminate_like_ctrl_c()
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except HsurfError as exc:
         print(f"hsurf: error: {exc}", file=sys.stderr)
         return 2
+    except _Terminated:
+        print("hsurf: terminated", file=sys.stderr)
+        return 143  # 128 + SIGTERM, as the shell reports a process killed by it
     except KeyboardInterrupt:
         print("hsurf: interrupted", file=sys.stderr)
         return 130
