@@ -39,10 +39,14 @@ function(hsurf_fetch_debian out_root)
 endfunction()
 
 # --- Eigen -------------------------------------------------------------------------------
+# cmeel-eigen (a build requirement) installs Eigen under <site-packages>/cmeel.prefix. pip's
+# isolated builds put it in an overlay folder that is on the build Python's sys.path but is
+# not its purelib, so every sys.path entry is searched.
 execute_process(
-  COMMAND "${Python_EXECUTABLE}" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"
-  OUTPUT_VARIABLE _purelib OUTPUT_STRIP_TRAILING_WHITESPACE)
-list(APPEND CMAKE_PREFIX_PATH "${_purelib}/cmeel.prefix")
+  COMMAND "${Python_EXECUTABLE}" -c
+    "import os, sys; print(';'.join(p for p in (os.path.join(e, 'cmeel.prefix') for e in sys.path if e) if os.path.isdir(p)))"
+  OUTPUT_VARIABLE _cmeel_prefixes OUTPUT_STRIP_TRAILING_WHITESPACE)
+list(APPEND CMAKE_PREFIX_PATH ${_cmeel_prefixes})
 find_package(Eigen3 3.3 QUIET NO_MODULE)
 
 # --- ONNX Runtime headers ----------------------------------------------------------------

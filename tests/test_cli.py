@@ -467,3 +467,20 @@ def test_info_prints_the_runtime_the_metadata_and_the_default_mode(tmp_path, mod
     out = capsys.readouterr().out
     assert "default mode: fast" in out
     assert "fast_smoothing 128, fast_smoothing_min 0)" in out
+
+
+def test_a_missing_optional_package_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    """hsurf train / export without torch (a plain `pip install .`) name the extra to install."""
+    import importlib.util
+
+    from hsurf.errors import MissingDependencyError
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "torch" else find_spec(name, *a))
+    assert run("train", "--run-dir", tmp_path / "run") == 2
+    assert "hsurf train needs torch: pip install 'hsurf[train]'" in error_line(capsys)
+    assert run("export", tmp_path / "w.pt", "-o", tmp_path / "m.onnx") == 2
+    assert "hsurf export needs torch" in error_line(capsys)
+    assert not list(tmp_path.iterdir())
+    assert issubclass(MissingDependencyError, ImportError)

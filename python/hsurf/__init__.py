@@ -1,13 +1,12 @@
 """hsurf: learned normal estimation for 3D point clouds (HSurf-Net) on a native engine."""
 
-from __future__ import annotations
-
 from .cloud import Cloud, extract_patches
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine, estimate_normals, runtime_info
 from .errors import (
     HsurfError,
     InferenceError,
     InputError,
+    MissingDependencyError,
     ModelError,
     PointCloudFileError,
     RuntimeNotAvailable,
@@ -26,6 +25,7 @@ __all__ = [
     "HsurfError",
     "InferenceError",
     "InputError",
+    "MissingDependencyError",
     "ModelError",
     "PointCloudFileError",
     "RuntimeNotAvailable",
@@ -35,7 +35,7 @@ __all__ = [
     "orient_normals",
     "pca_normals",
     "read",
+    "runtime_info",
     "smooth_normals",
     "write",
-    "runtime_info",
 ]

@@ -9,6 +9,7 @@ __all__ = [
     "RuntimeNotAvailable",
     "InferenceError",
     "PointCloudFileError",
+    "MissingDependencyError",
 ]
 
 
@@ -34,3 +35,18 @@ class InferenceError(HsurfError, RuntimeError):
 
 class PointCloudFileError(HsurfError, OSError):
     """A point-cloud file that cannot be read or written (missing, truncated, malformed)."""
+
+
+class MissingDependencyError(HsurfError, ImportError):
+    """An optional package that a feature needs is not installed (the message names the
+    package and the extra that installs it, e.g. ``pip install 'hsurf[train]'``)."""
+
+
+def require(module: str, extra: str, feature: str) -> None:
+    """Raises MissingDependencyError unless `module` can be imported."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise MissingDependencyError(
+            f"{feature} needs {module}: pip install 'hsurf[{extra}]' (or pip install {module})"
+        )

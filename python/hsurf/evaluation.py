@@ -22,7 +22,7 @@ import numpy as np
 from ._validation import is_int
 from .cloud import Cloud
 from .engine import Engine
-from .errors import InputError
+from .errors import InputError, require
 from .io.atomic import atomic_output
 from .metrics import angle_errors, pgp, pgp_auc, pgp_curve, rmse
 from .pca import pca_normals
@@ -518,12 +518,9 @@ def write_json(evaluation: Evaluation, path: str | os.PathLike[str]) -> None:
 
 def _pyplot():
     """matplotlib.pyplot on the Agg backend (no display needed)."""
-    try:
-        import matplotlib
-    except ImportError as exc:
-        raise ImportError(
-            "plots need matplotlib: pip install 'hsurf[eval]' (or pip install matplotlib)"
-        ) from exc
+    require("matplotlib", "eval", "plots")
+    import matplotlib
+
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 

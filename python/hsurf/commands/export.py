@@ -32,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..errors import require
+
+    for module in ("torch", "onnx"):
+        require(module, "train", "hsurf export")
     from ..training.export import export_checkpoint
 
     print(export_checkpoint(args.checkpoint, args.output, data_dir=args.data, name=args.name,

@@ -99,6 +99,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..errors import require
+
+    for module in ("torch", "trimesh"):
+        require(module, "train", "hsurf train")
     from ..training.cli import run_training
 
     return run_training(args)
