@@ -37,8 +37,8 @@ def _is_number(token: str) -> bool:
 
 
 def _delimiter(line: str) -> str | None:
-    """";" or "," when the line has one (in that order: a ";" table may hold decimal commas),
-    else None (whitespace)."""
+    """The line's separator: ';' or ',' when it has one (';' first: a ';' table may hold
+    decimal commas), else None (whitespace)."""
     for candidate in (";", ","):
         if candidate in line:
             return candidate

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...errors import require
 from .surface_sample import SurfaceSample
 
 __all__ = [
@@ -149,16 +150,13 @@ def load_mesh(path: str | Path) -> TriangleMesh:
     triangulated by trimesh.
 
     Raises:
-        ImportError: if ``trimesh`` is not installed.
+        MissingDependencyError (an ImportError): if ``trimesh`` is not installed.
         FileNotFoundError: if ``path`` does not exist.
         ValueError: if the file holds no triangles.
     """
-    try:
-        import trimesh
-    except ImportError as error:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "reading mesh files needs the optional dependency 'trimesh' (pip install trimesh)"
-        ) from error
+    require("trimesh", "train", "reading mesh files")
+    import trimesh
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"mesh file not found: {path}")
