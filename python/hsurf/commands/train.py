@@ -101,8 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..errors import require
 
-    for module in ("torch", "trimesh"):
-        require(module, "train", "hsurf train")
+    require("torch", "train", "hsurf train")  # meshes need trimesh too: checked when read
     from ..training.cli import run_training
 
     return run_training(args)
