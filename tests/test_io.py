@@ -667,6 +667,16 @@ def _open3d():
     return open3d
 
 
+def test_without_open3d_interop_names_the_package(monkeypatch):
+    import sys
+
+    from hsurf import interop
+
+    monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` fail
+    with pytest.raises(hsurf.MissingDependencyError, match="pip install open3d"):
+        interop.to_open3d(np.zeros((3, 3)))
+
+
 def test_open3d_interop(pca_model_bytes):
     o3d = _open3d()
     from hsurf import interop

@@ -11,19 +11,19 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, MissingDependencyError
 
 
 def _open3d() -> Any:
     try:
         import open3d
     except ImportError as exc:  # also a missing system library of the wheel (e.g. libusb)
-        raise ImportError(
+        raise MissingDependencyError(
             f"Open3D is not available ({exc}); install it with 'pip install open3d' "
             "(or open3d-cpu)"
         ) from exc
     except OSError as exc:
-        raise ImportError(f"Open3D failed to load ({exc})") from exc
+        raise MissingDependencyError(f"Open3D failed to load ({exc})") from exc
     return open3d
 
 
