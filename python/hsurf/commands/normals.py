@@ -123,6 +123,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="where tasks spill points (default: inside the output folder)")
 
 
+def _check_viewpoint_used(method: str, viewpoint: object) -> None:
+    """InputError for a --viewpoint that the orientation `method` would ignore."""
+    from ..errors import InputError
+
+    if viewpoint is not None and method != "viewpoint":
+        raise InputError(f"--viewpoint is only used by --orient viewpoint, not --orient {method}")
+
+
 def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.ndarray | None]:
     """The orientation method and viewpoint for this run."""
     from ..errors import InputError
@@ -132,8 +140,7 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
     if method is None:
         method = "viewpoint" if args.viewpoint is not None or lidar_bin else "none"
     viewpoint = args.viewpoint
-    if viewpoint is not None and method != "viewpoint":
-        raise InputError(f"--viewpoint is only used by --orient viewpoint, not --orient {method}")
+    _check_viewpoint_used(method, viewpoint)
     if method == "viewpoint" and viewpoint is None:
         viewpoint = attributes.get("_viewpoint")
         if viewpoint is None:
@@ -258,8 +265,7 @@ def _las_orientation(args: argparse.Namespace, what: str) -> str:
     from ..errors import InputError
 
     method = args.orient or ("viewpoint" if args.viewpoint is not None else "none")
-    if args.viewpoint is not None and method != "viewpoint":
-        raise InputError(f"--viewpoint is only used by --orient viewpoint, not --orient {method}")
+    _check_viewpoint_used(method, args.viewpoint)
     if method == "viewpoint" and args.viewpoint is None:
         raise InputError(f"--orient viewpoint needs --viewpoint X,Y,Z for {what}")
     return method
