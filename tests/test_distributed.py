@@ -270,12 +270,40 @@ def test_a_neighbour_that_cannot_be_read_fails_the_tiles_that_need_it(data, tmp_
     far.mkdir()
     shutil.copy(shared_data("las", "vegetation_1_3.las"), far / "far.las")
     summary = process_tiles([tiles, far], tmp_path / "out", model=data.model, workers=2,
-                            memory_budget_mb=BUDGET, retries=0)
+                            memory_budget_mb=BUDGET, retries=2)
+    # An error about the data repeats, so it is not retried: one attempt each.
+    assert summary.failed and all(f.attempts == 1 for f in summary.failed)
     failed = {f.input.name: f.error for f in summary.failed}
     assert "autzen_1.las: points lie outside the header's bounds" in failed.pop("autzen_1.las")
     assert failed and all("a neighbouring file" in e and "autzen_1.las" in e
                           for e in failed.values())
     assert "far.las" in {r.input.name for r in summary.done}
+
+
+def test_only_errors_about_the_data_go_unretried():
+    """A damaged file fails at once; an error that an OSError caused (a lost mount, a full
+    disk) may pass, so it is retried."""
+    from hsurf.distributed import _repeats
+
+    def caught(exc: Exception, cause: Exception | None = None) -> Exception:
+        """`exc` as an except clause sees it, raised from `cause`."""
+        try:
+            if cause is None:
+                raise exc
+            try:
+                raise cause
+            except Exception as inner:
+                raise exc from inner
+        except Exception as got:  # noqa: BLE001
+            return got
+
+    assert _repeats(caught(hsurf.PointCloudFileError("x.las: not a readable LAS/LAZ file")))
+    assert _repeats(caught(hsurf.InputError("x.las: not every point got a normal")))
+    file_error = hsurf.PointCloudFileError
+    assert _repeats(caught(file_error("a neighbouring file"), file_error("x.las: damaged")))
+    assert not _repeats(caught(file_error("x.las: cannot write"), OSError(28, "disk full")))
+    assert not _repeats(caught(hsurf.InputError("x"), FileNotFoundError("gone")))
+    assert not _repeats(caught(RuntimeError("worker lost")))
 
 
 def test_local_pool_splits_one_huge_file_survives_a_killed_process(data, tmp_path):

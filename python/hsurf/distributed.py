@@ -31,7 +31,9 @@ way under ``.hsurf/parts/`` until their file's output is written.
 and its task rescheduled by Dask itself, up to ``distributed.scheduler.allowed-failures``). The
 local pool retries a failed task itself, and after a worker process dies starts a new pool and
 runs the tasks in flight again (each charged one attempt). A file that keeps failing is listed
-in :attr:`Summary.failed` with its error; the others complete.
+in :attr:`Summary.failed` with its error; the others complete. An error about the data itself
+(an :class:`~hsurf.InputError` or :class:`~hsurf.PointCloudFileError` not caused by an
+``OSError``, such as a damaged file) would repeat, so it fails the file at once, unretried.
 
 **Model.** Workers build one :class:`~hsurf.Engine` per process and reuse it for every task
 (cached by the model's SHA-256 and the engine options); the worker checks that the model file
@@ -643,14 +645,20 @@ class _Orchestrator:
             self._retry_or_fail(job, _describe(exc), backend.traceback(fut, exc),
                                 retried=backend.retries_tasks)
             return False
-        self._succeeded(job, value)
+        if "repeats" in value:  # an error about the data: a retry would give it again
+            self._retry_or_fail(job, value["repeats"], value["traceback"], final=True)
+        else:
+            self._succeeded(job, value)
         return False
 
-    def _retry_or_fail(self, job: _Job, error: str, trace: str, retried: bool = False) -> None:
-        if not retried and job.attempts <= self.retries:
+    def _retry_or_fail(self, job: _Job, error: str, trace: str, retried: bool = False,
+                       final: bool = False) -> None:
+        """Queues the job again, or records its file as failed: when `final`, or when the
+        backend (`retried`) or this loop has spent the retries."""
+        if not (retried or final) and job.attempts <= self.retries:
             self.queue.append(job)
             return
-        attempts = self.retries + 1 if retried else job.attempts
+        attempts = job.attempts if final or not retried else self.retries + 1
         state = self.state[job.file]
         if state.failed:
             return
@@ -746,10 +754,8 @@ class _DaskBackend(_Backend):
     def submit(self, context_path: str, job: _Job) -> Any:
         self.count += 1
         key = f"hsurf-{job.kind}-{job.file}-{job.part}-{self.run_id}-{self.count}"
-        function = _run_finalize if job.kind == "finalize" else _run_unit
-        args = (context_path, job.file) if job.kind == "finalize" else \
-            (context_path, job.file, job.part)
-        return self.client.submit(function, *args, key=key, retries=self.retries, pure=False)
+        return self.client.submit(_run_job, context_path, job.kind, job.file, job.part,
+                                  key=key, retries=self.retries, pure=False)
 
     def wait(self, futures: list[Any]) -> list[Any]:
         return list(self.distributed.wait(futures, return_when="FIRST_COMPLETED").done)
@@ -785,9 +791,7 @@ class _PoolBackend(_Backend):
                                    mp_context=multiprocessing.get_context("spawn"))
 
     def submit(self, context_path: str, job: _Job) -> Any:
-        if job.kind == "finalize":
-            return self.pool.submit(_run_finalize, context_path, job.file)
-        return self.pool.submit(_run_unit, context_path, job.file, job.part)
+        return self.pool.submit(_run_job, context_path, job.kind, job.file, job.part)
 
     def wait(self, futures: list[Any]) -> list[Any]:
         return list(wait_futures(futures, return_when=FIRST_COMPLETED).done)
@@ -987,6 +991,32 @@ class _CoreSink:
         out = mm[local] != 0
         del mm
         return out
+
+
+def _run_job(context_path: str, kind: str, file: int, part: int | None) -> dict[str, Any]:
+    """Task: runs one job. An error that a retry would repeat (see :func:`_repeats`) is
+    returned as ``{"repeats": error, "traceback": text}``, so neither Dask nor the pool
+    retries it."""
+    try:
+        if kind == "finalize":
+            return _run_finalize(context_path, file)
+        return _run_unit(context_path, file, part)
+    except (InputError, PointCloudFileError) as exc:
+        if not _repeats(exc):
+            raise
+        return {"repeats": _describe(exc), "traceback": traceback.format_exc()}
+
+
+def _repeats(exc: BaseException) -> bool:
+    """Whether an error is about the data itself (a damaged file, points that cannot be
+    processed), so that running the task again gives it again. One caused by an ``OSError``
+    (a lost mount, a full disk) may pass, and is retried."""
+    cause = exc.__cause__ or exc.__context__
+    while cause is not None:
+        if isinstance(cause, OSError) and not isinstance(cause, PointCloudFileError):
+            return False
+        cause = cause.__cause__ or cause.__context__
+    return isinstance(exc, (InputError, PointCloudFileError))
 
 
 def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
