@@ -373,6 +373,16 @@ def test_cli_argument_errors(data, tmp_path, capsys):
     assert "--workers" in capsys.readouterr().err
     assert cli.main(base + ["--workers", "2", "--orient", "mst"]) == 2
     assert "mst" in capsys.readouterr().err
+    with pytest.MonkeyPatch.context() as patch:  # a plain install has no dask.distributed
+        import importlib.util
+
+        find_spec = importlib.util.find_spec
+        patch.setattr(importlib.util, "find_spec",
+                      lambda name, *a: None if name == "distributed" else find_spec(name, *a))
+        assert cli.main(base + ["--scheduler", "tcp://127.0.0.1:1"]) == 2
+        assert ("a Dask scheduler needs distributed: pip install 'hsurf[distributed]'"
+                in capsys.readouterr().err)
+        assert not (tmp_path / "o").exists()
     assert cli.main(["normals", str(tmp_path / "nothing*.las"), "-o", str(tmp_path / "o"),
                      "--model", str(data.model)]) == 2
     assert "no LAS/LAZ file matches" in capsys.readouterr().err

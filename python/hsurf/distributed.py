@@ -75,7 +75,7 @@ from .engine import (
     DEFAULT_FAST_SMOOTHING_MIN,
     Engine,
 )
-from .errors import InputError, ModelError, PointCloudFileError
+from .errors import InputError, ModelError, PointCloudFileError, require
 from .io import las as las_io
 from .io.atomic import atomic_output, temporary_prefix
 
@@ -248,10 +248,13 @@ def process_tiles(
         InputError: bad options, no inputs, inputs with the same name, an output folder that
             holds an input.
         ModelError: a bad model, or ``mode="fast"`` with a model without a point head.
+        MissingDependencyError: a `scheduler` without dask.distributed installed.
     """
     start = time.perf_counter()
     options = _check_options(mode, retries, threads_per_worker, memory_budget_mb, orient,
                              viewpoint, split_points, workers, scheduler)
+    if scheduler is not None:
+        require("distributed", "distributed", "a Dask scheduler")
     paths = find_inputs(inputs)
     out = Path(output_dir).resolve()
     _check_names(paths, out)
@@ -732,11 +735,8 @@ class _DaskBackend(_Backend):
     retries_tasks = True
 
     def __init__(self, scheduler: Any, retries: int) -> None:
-        try:
-            import distributed
-        except ImportError as exc:
-            raise InputError("a Dask scheduler needs dask.distributed: pip install "
-                             "'hsurf[distributed]'") from exc
+        import distributed
+
         self.distributed = distributed
         self.own = not isinstance(scheduler, distributed.Client)
         if self.own:

@@ -355,13 +355,8 @@ def _run_tiles(args: argparse.Namespace) -> int:
 def _orient(points: np.ndarray, normals: np.ndarray, method: str,
             viewpoint: np.ndarray | None) -> np.ndarray:
     """Oriented (N, 3) float32 normals via hsurf.orient.orient_normals (rows of NaN kept)."""
-    from ..errors import InputError
+    from ..orient import orient_normals
 
-    try:
-        from ..orient import orient_normals
-    except ImportError as exc:
-        raise InputError(f"--orient {method} needs hsurf.orient, which this installation "
-                         f"lacks ({exc})") from exc
     valid = np.isfinite(normals).all(axis=1)
     if valid.all():
         return np.asarray(orient_normals(points, normals, method=method, viewpoint=viewpoint),
