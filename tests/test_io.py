@@ -69,7 +69,10 @@ def test_points_without_normals_and_empty_clouds(tmp_path, suffix):
     empty, _ = hsurf.read(tmp_path / f"e{suffix}")
     assert empty.shape == (0, 3)
     hsurf.write(tmp_path / f"n{suffix}", np.zeros((0, 3)), np.zeros((0, 3), np.float32))
-    assert hsurf.read(tmp_path / f"n{suffix}")[0].shape == (0, 3)
+    empty, attributes = hsurf.read(tmp_path / f"n{suffix}")
+    assert empty.shape == (0, 3)
+    if suffix != ".pts":  # a .pts file holds a point count, no column names
+        assert attributes["normals"].shape == (0, 3)
 
 
 def test_float32_points_stay_float32_exact_in_ply_and_pcd(tmp_path):

@@ -94,15 +94,16 @@ def looks_like_normals(columns: np.ndarray) -> bool:
 def split_table(data: np.ndarray, names: list[str] | None = None) -> tuple[np.ndarray, Attributes]:
     """Splits an (N, C >= 3) table into (N, 3) float64 points and attributes.
 
-    Columns 3..5 become ``"normals"`` when they are unit vectors (or named nx ny nz); the other
-    columns become attributes named after `names` (one per column) or ``column_<index>``.
+    Columns 3..5 become ``"normals"`` when they are unit vectors (or named nx ny nz, or the
+    table has no rows: an empty cloud with normals, as hsurf writes it); the other columns
+    become attributes named after `names` (one per column) or ``column_<index>``.
     """
     points = np.ascontiguousarray(data[:, :3], dtype=np.float64)
     attributes: Attributes = {}
     columns = data.shape[1]
     start = 3
     named_normals = names is not None and [n.lower() for n in names[3:6]] == ["nx", "ny", "nz"]
-    if columns >= 6 and (named_normals or looks_like_normals(data[:, 3:6])):
+    if columns >= 6 and (named_normals or not len(data) or looks_like_normals(data[:, 3:6])):
         attributes[NORMALS] = np.ascontiguousarray(data[:, 3:6], dtype=np.float32)
         start = 6
     for i in range(start, columns):

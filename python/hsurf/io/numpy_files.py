@@ -1,9 +1,10 @@
 """NumPy .npy: an (N, >=3) array, or a structured array with fields x, y, z.
 
-Reading: columns 3..5 of a plain array become ``"normals"`` when they are unit vectors, other
-columns ``column_<i>``; a structured array's fields nx, ny, nz become ``"normals"`` and its
-other fields attributes of the same name. Writing: (N, 3) float64, or (N, 6) float64 with the
-normals in columns 3..5 (other attributes are not written).
+Reading: columns 3..5 of a plain array become ``"normals"`` when they are unit vectors (or the
+array has no rows), other columns ``column_<i>``; a structured array's fields nx, ny, nz
+become ``"normals"`` and its other fields attributes of the same name. Writing: (N, 3)
+float64, or (N, 6) float64 with the normals in columns 3..5 (other attributes are not
+written).
 """
 
 from __future__ import annotations
