@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 import pytest
 
@@ -161,16 +158,3 @@ def test_mst_tiny_inputs():
     np.testing.assert_array_equal(out, [[0, 0, 1]])  # radial is undefined: up
     nan = np.full((3, 3), np.nan, dtype=np.float32)
     assert np.isnan(orient_normals(np.eye(3), nan, method="mst")).all()
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("HSURF_TIMING"),
-                    reason="set HSURF_TIMING=1 for the 1M-point timing check")
-def test_mst_one_million_points_timing():
-    pts, truth = noisy_sphere(1_000_000, seed=9)
-    flipped = random_flips(truth)
-    start = time.perf_counter()
-    out = orient_normals(pts, flipped, method="mst")
-    seconds = time.perf_counter() - start
-    share = np.mean(np.einsum("ij,ij->i", out, truth) > 0)
-    print(f"\nMST orientation of 1,000,000 points (k=16): {seconds:.1f} s, {share:.4%} outward")

@@ -2,12 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import subprocess
-import sys
-import textwrap
-
 import numpy as np
 import pytest
 
@@ -354,64 +348,3 @@ def test_empty_las_gives_an_empty_copy(engine, tmp_path):
     written = laspy.read(out)
     assert len(written.points) == 0
     assert set(scene.NORMAL_DIMENSIONS) <= set(written.point_format.dimension_names)
-
-
-# --- memory: a 1M-point scene in a subprocess (printed, not asserted) ----------------------
-
-# Peak RSS is read as VmHWM (this process image only): ru_maxrss would include the RSS of the
-# pytest parent at fork time, which Linux carries across exec.
-_MEMORY_CHILD = textwrap.dedent("""
-    import json, sys, time
-    import numpy as np, laspy, hsurf
-    from hsurf.scene import process_las
-    from hsurf.testing import constant_normal_model
-
-    def hwm():
-        with open("/proc/self/status") as f:
-            return next(int(l.split()[1]) for l in f if l.startswith("VmHWM")) / 1024
-
-    src, dst, budget, mode = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4]
-    engine = hsurf.Engine(constant_normal_model(32), threads=2, memory_budget_mb=budget / 4)
-    base = hwm()
-    start = time.perf_counter()
-    if mode == "run":
-        process_las(src, dst, engine, memory_budget_mb=budget)
-    print(json.dumps({"base": base, "peak": hwm(), "seconds": time.perf_counter() - start}))
-""")
-
-
-def make_scene(laspy, path, n: int) -> None:
-    """n points of rolling ground with flat roofs, ~1 point per m^2, UTM offsets, 1 mm scale."""
-    gen = np.random.default_rng(0)
-    side = np.sqrt(n)
-    x, y = gen.uniform(0, side, n), gen.uniform(0, side, n)
-    z = 5 * np.sin(x / 37.0) * np.cos(y / 53.0) + 0.02 * gen.normal(size=n)
-    z[(np.floor(x / 40) + np.floor(y / 40)) % 5 == 0] += 8.0
-    header = laspy.LasHeader(point_format=3, version="1.2")
-    header.offsets, header.scales = [500_000.0, 4_000_000.0, 0.0], [0.001, 0.001, 0.001]
-    las = laspy.LasData(header)
-    las.x, las.y, las.z = x + 500_000.0, y + 4_000_000.0, z
-    las.gps_time = np.arange(n, dtype=np.float64)
-    las.write(path)
-
-
-@pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("HSURF_TIMING"),
-                    reason="set HSURF_TIMING=1 for the 1M-point peak-memory check")
-@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads /proc (Linux)")
-def test_peak_memory_of_a_one_million_point_scene(tmp_path):
-    laspy = laspy_module()
-    budget = 64.0
-    for n in (250_000, 1_000_000, 4_000_000):
-        src = tmp_path / f"scene{n}.las"
-        make_scene(laspy, src, n)
-        figures = {}
-        for mode in ("base", "run"):
-            done = subprocess.run(
-                [sys.executable, "-c", _MEMORY_CHILD, str(src), str(tmp_path / "out.las"),
-                 str(budget), mode], check=True, capture_output=True, text=True)
-            figures[mode] = json.loads(done.stdout.strip().splitlines()[-1])
-        extra = figures["run"]["peak"] - figures["base"]["base"]
-        print(f"\n{n:,} points, budget {budget:.0f} MiB: peak RSS {figures['run']['peak']:.0f} "
-              f"MiB (interpreter + libraries {figures['base']['base']:.0f} MiB, working "
-              f"{extra:.0f} MiB), {figures['run']['seconds']:.1f} s")
