@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -58,7 +60,7 @@ def test_local_noise_is_zero_on_quadrics_and_grows_with_noise():
     assert hsurf.local_noise(grid_surface(60, bowl)).max() < 1e-3
     medians = [float(np.median(hsurf.local_noise(grid_surface(60, bowl, noise, seed=1))))
                for noise in (0.05, 0.2, 0.5, 1.0)]
-    assert all(a < b for a, b in zip(medians, medians[1:])), medians
+    assert all(a < b for a, b in itertools.pairwise(medians)), medians
     assert medians[0] < NOISE_LOW and medians[-1] > NOISE_HIGH, medians
     # Dimensionless: the same for the cloud scaled and moved far from the origin.
     noisy = grid_surface(40, bowl, 0.3, seed=2)

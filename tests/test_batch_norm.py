@@ -112,9 +112,9 @@ def test_network_with_and_without_it_agrees(monkeypatch):
         grads = torch.autograd.grad(sum(o.sum() for o in outputs), list(net.parameters()))
         results.append((outputs, grads, {k: v.clone() for k, v in net.state_dict().items()}))
     (out_a, grad_a, state_a), (out_b, grad_b, state_b) = results
-    for a, b in zip(out_a, out_b):
+    for a, b in zip(out_a, out_b, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
-    for a, b in zip(grad_a, grad_b):
+    for a, b in zip(grad_a, grad_b, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-9)
     for key in state_a:
         torch.testing.assert_close(state_a[key], state_b[key], rtol=1e-9, atol=1e-10)

@@ -72,7 +72,7 @@ def test_shared_engine_matches_sequential_calls(engines, mode):
         together = _run_together([
             (lambda p=points, i=idx: engine.estimate(p, indices=i)) for points, idx in jobs
         ])
-        for a, b in zip(sequential, together):
+        for a, b in zip(sequential, together, strict=True):
             np.testing.assert_array_equal(a, b)
 
 
@@ -90,11 +90,11 @@ def test_shared_cloud_built_lazily_by_concurrent_calls(engines):
     work += [lambda: cloud.knn(selections[1], 12), lambda: cloud.patches(selections[2], P),
              lambda: engines["fast"].estimate(cloud, indices=selections[3])]
     results = _run_together(work)
-    for a, b in zip(expected, results[:THREADS]):
+    for a, b in zip(expected, results[:THREADS], strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(expected_knn, results[THREADS]):
+    for a, b in zip(expected_knn, results[THREADS], strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(expected_patches, results[THREADS + 1]):
+    for a, b in zip(expected_patches, results[THREADS + 1], strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(expected_fast, results[THREADS + 2])
 

@@ -97,9 +97,10 @@ def assert_equals_reference(data, out: Path, autzen_outputs: list[str]) -> None:
     (P+1)-th distances or where rounding alone can turn the normal further."""
     got = np.full_like(data.reference, np.nan)
     coords = np.full_like(data.points, np.nan)
-    parts = [(name, mask) for name, mask in zip(autzen_outputs, data.masks)]
     if len(autzen_outputs) == 1:  # the unsplit file
         parts = [(autzen_outputs[0], np.ones(data.n_autzen, dtype=bool))]
+    else:
+        parts = list(zip(autzen_outputs, data.masks, strict=True))
     inputs = {p.name: p for p in data.tiles.iterdir()}
     inputs["autzen_trim.las"] = shared_data("las", "autzen_trim.las")
     for name, mask in parts + [("simple.las", None)]:
@@ -339,6 +340,65 @@ def test_local_pool_splits_one_huge_file_survives_a_killed_process(data, tmp_pat
     assert result.cells >= 4 and result.model_loads == 1
     assert_equals_reference(data, out, ["autzen_trim.las"])
     assert_clean(out, ["autzen_trim.las", "simple.las"])
+
+
+@pytest.mark.parametrize("own_scratch", [False, True], ids=["default-scratch", "--scratch"])
+def test_sigint_to_the_client_alone_stops_the_pool_at_once(tmp_path, own_scratch):
+    """SIGINT sent to the client's process only (a scheduler's or a script's kill, not a
+    terminal's Ctrl-C, which reaches the whole group): the pool's task is stopped rather than
+    waited for (minutes here), and nothing of the run is left, in --scratch either."""
+    import subprocess
+    import sys
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "lone-star.laz").write_bytes(shared_data("las", "lone-star.laz").read_bytes())
+    out, scratch = tmp_path / "out", tmp_path / "scratch"
+    command = [sys.executable, "-m", "hsurf", "normals", str(folder), "-o", str(out),
+               "--workers", "1", "--threads", "1"]
+    if own_scratch:
+        command += ["--scratch", str(scratch)]
+    process = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,  # the signal below reaches the client only
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    tasks = scratch if own_scratch else out / WORK_FOLDER
+    deadline = time.monotonic() + 120
+    while not list(tasks.rglob("*.hsurf-task")) and process.poll() is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
+    process.send_signal(signal.SIGINT)
+    try:
+        _, err = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        for pid in running(children) + [str(process.pid)]:
+            os.kill(int(pid), signal.SIGKILL)
+        process.communicate()
+        pytest.fail("the client still waited for its pool's task 60 s after SIGINT")
+    assert process.returncode == 130, err
+    assert "interrupted" in err
+    assert not (out / "lone-star.laz").exists()
+    assert sorted(p.name for p in (out / WORK_FOLDER).iterdir()) == ["done", "parts"]
+    assert not list(out.rglob("*.hsurf-task")) and not list(tasks.rglob("*.hsurf-task"))
+    deadline = time.monotonic() + 10  # the pool's processes are gone, not left running
+    while running(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not running(children)
+
+
+def running(pids: list[str]) -> list[str]:
+    """The processes among `pids` that still run (a zombie, not yet reaped, does not)."""
+    alive = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if state not in ("Z", "X"):
+            alive.append(pid)
+    return alive
 
 
 def test_cli_on_a_folder_and_a_glob(data, client, tmp_path, capsys):

@@ -59,7 +59,7 @@ def trained_like(cfg: ModelConfig, seed: int = 0, negative_scales: bool = False)
 
 def max_diffs(a: tuple[torch.Tensor, ...], b: tuple[torch.Tensor, ...]) -> list[float]:
     assert len(a) == len(b)
-    return [float((x - y).abs().max()) for x, y in zip(a, b)]
+    return [float((x - y).abs().max()) for x, y in zip(a, b, strict=True)]
 
 
 @pytest.mark.parametrize("negative_scales", [False, True], ids=["offset-stream", "explicit-bn"])
@@ -135,7 +135,7 @@ def test_export_runs_in_onnxruntime_and_engine(name: str, chunk: int) -> None:
             expected = [t.numpy() for t in model(x)]
         got = session.run(names, {"patches": x.numpy()})
         assert [g.shape for g in got] == [e.shape for e in expected]
-        for g, e in zip(got, expected):
+        for g, e in zip(got, expected, strict=True):
             assert np.abs(g - e).max() <= 1e-4
         via_engine = engine.run_patches(x.numpy())
         assert np.abs(via_engine - expected[0]).max() <= 1e-4

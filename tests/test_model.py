@@ -80,12 +80,12 @@ def test_matches_literal_published_computation(cfg: ModelConfig) -> None:
     x = make_patches(3, cfg.patch_size, seed=2, dtype=torch.float64)
     fast = model(x)
     ref = reference_forward(model, x)
-    for a, b in zip(fast, ref):
+    for a, b in zip(fast, ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
     params = list(model.parameters())
     g_fast = torch.autograd.grad(fast[0].sum() + fast[1].sum(), params)
     g_ref = torch.autograd.grad(ref[0].sum() + ref[1].sum(), params)
-    for a, b in zip(g_fast, g_ref):
+    for a, b in zip(g_fast, g_ref, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
 
 
@@ -134,7 +134,7 @@ def test_gradients_reach_every_parameter() -> None:
 # ---------------------------------------------------------------------------- loss
 def _loss_numpy(pred, weights, patches, gt) -> tuple[float, float, float]:
     gt = gt / np.linalg.norm(gt, axis=1, keepdims=True)
-    sin = np.mean([np.linalg.norm(np.cross(p, g)) for p, g in zip(pred, gt)])
+    sin = np.mean([np.linalg.norm(np.cross(p, g)) for p, g in zip(pred, gt, strict=True)])
     m = weights.shape[1]
     errs = []
     for b in range(len(pred)):

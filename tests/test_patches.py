@@ -63,7 +63,7 @@ def test_patches_do_not_depend_on_threads_or_layout():
     strided = np.zeros((4000, 6))
     strided[:, ::2] = points
     c = hsurf.extract_patches(strided[:, ::2], q, 64, threads=2)
-    for x, y, z in zip(a, b, c):
+    for x, y, z in zip(a, b, c, strict=True):
         np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(x, z)
 

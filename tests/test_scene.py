@@ -52,7 +52,7 @@ class NeighbourSpy:
         def estimate(runner, cloud, pos, ids):
             spy.runner = runner
             nb, _ = cloud.knn(pos, runner.p)
-            for q, row in zip(ids[pos], ids[nb]):
+            for q, row in zip(ids[pos], ids[nb], strict=True):
                 assert int(q) not in spy.sets, "a point was estimated twice"
                 spy.sets[int(q)] = np.sort(row)
             return original(runner, cloud, pos, ids)

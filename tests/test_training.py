@@ -68,7 +68,7 @@ def test_tuning_split_is_not_the_validation_split():
     assert {item.variant for item in tuning} == set(VARIANTS)
     assert all(item.shape.startswith("synthetic:") for item in tuning)
     again = tuning_clouds(DATA, shapes=2)
-    for a, b in zip(tuning, again):  # deterministic
+    for a, b in zip(tuning, again, strict=True):  # deterministic
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.queries, b.queries)
     held_out = validation_clouds(DATA)
@@ -158,7 +158,9 @@ def test_resume_continues_the_run(trained_run, tmp_path, name):
     resumed.load(run / name)
     assert resumed.step == trainer.step and resumed.patches_seen == 80
     if name == "checkpoint.pt":
-        for a, b in zip(resumed.model.state_dict().values(), trainer.model.state_dict().values()):
+        weights = zip(resumed.model.state_dict().values(),
+                      trainer.model.state_dict().values(), strict=True)
+        for a, b in weights:
             torch.testing.assert_close(a, b)
         assert resumed.optimizer.state_dict()["state"]
     resumed.train(progress=False)

@@ -293,6 +293,7 @@ def process_tiles(
         "independent": bool(independent),
         "split_points": int(split_points),
         "scratch": str(scratch),
+        "run": run_dir.name,
     }
     context_path = run_dir / "context.json"
     _write_json(context_path, context)
@@ -305,6 +306,8 @@ def process_tiles(
             runner.run(backend)
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
+        if scratch != run_dir:
+            _remove_task_folders(scratch, run_dir.name)
         _remove_stale_temporaries(out, [Path(f["path"]).name for f in files])
     return Summary(tuple(runner.done), tuple(runner.skipped),
                    tuple(sorted(runner.failed.values(), key=lambda f: str(f.input))),
@@ -537,6 +540,22 @@ def _remove_stale_temporaries(out: Path, names: list[str]) -> None:
         done = out / WORK_FOLDER / "done"
         for stale in done.glob(f"{glob.escape(temporary_prefix(name + '.json'))}*.tmp.json"):
             stale.unlink(missing_ok=True)
+
+
+def _task_folder(context: dict[str, Any], name: str) -> Path:
+    """A new scratch folder for one task on input `name`, named after the run, so that the
+    client can find those that a stopped task left (:func:`_remove_task_folders`)."""
+    scratch = Path(context["scratch"])
+    scratch.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f"{name}.{context['run']}.", suffix=".hsurf-task",
+                                 dir=scratch))
+
+
+def _remove_task_folders(scratch: Path, run: str) -> None:
+    """Scratch folders of this run's tasks that were stopped midway (a pool stopped by
+    Ctrl-C); on a Dask cluster, only those on the client's own file system."""
+    for stale in scratch.glob(f"*.{run}.*.hsurf-task"):
+        shutil.rmtree(stale, ignore_errors=True)
 
 
 def _describe(exc: BaseException) -> str:
@@ -807,6 +826,22 @@ class _PoolBackend(_Backend):
         for fut in futures:
             fut.cancel()
 
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is not None:  # Ctrl-C, SIGTERM or an error: stop the running tasks now
+            self._stop_processes()
+        self.close()
+
+    def _stop_processes(self) -> None:
+        """Terminates the pool's processes, so that closing does not wait for their tasks
+        (their outputs are atomic: a task stopped midway leaves only temporaries, which the
+        run removes)."""
+        if hasattr(self.pool, "terminate_workers"):  # Python >= 3.14
+            self.pool.terminate_workers()
+            return
+        for process in list((getattr(self.pool, "_processes", None) or {}).values()):
+            if process.is_alive():
+                process.terminate()
+
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
@@ -1028,9 +1063,7 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
     out = Path(context["output_dir"])
     name = Path(unit.info["path"]).name
     cells = unit.cells
-    scratch = Path(context["scratch"])
-    scratch.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f"{name}.", suffix=".hsurf-task", dir=scratch))
+    work = _task_folder(context, name)
     try:
         solved = _solve(unit, engine, work)
         fingerprint = _fingerprint(context, unit.info, cells)
@@ -1272,9 +1305,7 @@ def _run_finalize(context_path: str, file: int) -> dict[str, Any]:
     name = Path(f["path"]).name
     cells = _cells(f, context["split_points"])
     folder = _parts_folder(out, name)
-    scratch = Path(context["scratch"])
-    scratch.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix=f"{name}.", suffix=".hsurf-task", dir=scratch))
+    work = _task_folder(context, name)
     budget = context["memory_budget_mb"] * 2**20
     block = scene._block_bytes(budget)
     chunk_points = int(np.clip(min(64 * 2**20, budget / 8) // (2 * f["record"] + 128),

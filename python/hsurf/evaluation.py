@@ -168,7 +168,7 @@ class Evaluation:
                 lambda s, m=method: np.array(list(s.pgp(m, thresholds).values()))
             )
             table[method] = {
-                k: {int(t): float(x) for t, x in zip(thresholds, v)}
+                k: {int(t): float(x) for t, x in zip(thresholds, v, strict=True)}
                 for k, v in self._with_average(per_list, len(thresholds)).items()
             }
         return table
@@ -609,7 +609,7 @@ def plot_error_heatmap(
             scatter = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=value[shown], cmap="turbo",
                                  vmin=0.0, vmax=max_error, s=size, linewidths=0,
                                  depthshade=False)
-            for axis, c in zip("xyz", centre):
+            for axis, c in zip("xyz", centre, strict=True):
                 getattr(ax, f"set_{axis}lim")(c - half, c + half)
             ax.set_box_aspect((1, 1, 1))
             ax.view_init(elev=25, azim=-60)

@@ -127,7 +127,7 @@ def text_column(values: np.ndarray) -> list[str]:
 def text_rows(columns: list[np.ndarray]) -> Iterator[str]:
     """Lines (with newline) of space-separated exact values; each column (N,) of any dtype."""
     texts = [text_column(c) for c in columns]
-    for row in zip(*texts):
+    for row in zip(*texts, strict=True):
         yield " ".join(row) + "\n"
 
 

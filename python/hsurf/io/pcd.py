@@ -60,8 +60,8 @@ class _Header:
 
     @property
     def record(self) -> np.dtype:
-        return np.dtype([(name, dt, (c,)) if c > 1 else (name, dt)
-                         for name, dt, c in zip(self.fields, self.dtypes, self.counts)])
+        fields = zip(self.fields, self.dtypes, self.counts, strict=True)
+        return np.dtype([(name, dt, (c,)) if c > 1 else (name, dt) for name, dt, c in fields])
 
 
 def _numbers(path: Path, key: str, values: list[str], kind: type) -> list:
@@ -104,7 +104,7 @@ def _parse_header(path: Path, handle: BinaryIO) -> _Header:
             f"COUNT ({len(counts)}) must name the same number of fields"
         )
     dtypes = []
-    for name, size, kind, count in zip(fields, sizes, types, counts):
+    for name, size, kind, count in zip(fields, sizes, types, counts, strict=True):
         if (kind, size) not in _TYPES or count < 1:
             raise PointCloudFileError(
                 f"{path}: field {name!r} has an unsupported TYPE {kind} SIZE {size} COUNT {count}"
@@ -184,7 +184,7 @@ def _read_compressed(path: Path, handle: BinaryIO, header: _Header) -> np.ndarra
         raise PointCloudFileError(f"{path}: corrupt binary_compressed data (wrong size)")
     out = np.empty(header.points, dtype=record)
     offset = 0
-    for name, dt, count in zip(header.fields, header.dtypes, header.counts):
+    for name, dt, count in zip(header.fields, header.dtypes, header.counts, strict=True):
         values = np.frombuffer(raw, dtype=dt, count=header.points * count, offset=offset)
         out[name] = values.reshape(header.points, count) if count > 1 else values
         offset += header.points * count * dt.itemsize
@@ -228,7 +228,7 @@ def _read_ascii(path: Path, handle: BinaryIO, header: _Header) -> np.ndarray:
     tokens = np.array(rows, dtype=str).reshape(header.points, width)
     out = np.empty(header.points, dtype=header.record)
     column = 0
-    for name, dt, count in zip(header.fields, header.dtypes, header.counts):
+    for name, dt, count in zip(header.fields, header.dtypes, header.counts, strict=True):
         part = tokens[:, column] if count == 1 else tokens[:, column:column + count]
         try:
             out[name] = _ascii_column(part, name, dt)

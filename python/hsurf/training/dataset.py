@@ -157,11 +157,11 @@ class TrainingStream:
         sizes = np.full(groups, batch_size // groups)
         sizes[: batch_size % groups] += 1
         parts: list[tuple[np.ndarray, ...]] = []
-        for member_index, size in zip(members, sizes):
+        for member_index, size in zip(members, sizes, strict=True):
             member = self.pool[int(member_index)]
             queries = self.rng.choice(len(member.cloud), int(size), replace=False)
             parts.append(patch_batch(member, queries, self.patch_size, self.point_normals))
-        return tuple(np.concatenate(items) for items in zip(*parts))
+        return tuple(np.concatenate(items) for items in zip(*parts, strict=True))
 
 
 @dataclass
@@ -232,8 +232,9 @@ def build_validation_set(config: DataConfig, patch_size: int,
         if item.shape not in shapes:
             shapes.append(item.shape)
         member = PoolMember(item.variant, Cloud(item.points), item.normals)
-        for store, part in zip(variants[item.variant],
-                               patch_batch(member, item.queries, patch_size, point_normals)):
+        # Three stores, two parts without a point head: its targets' store stays empty.
+        parts = patch_batch(member, item.queries, patch_size, point_normals)
+        for store, part in zip(variants[item.variant], parts, strict=False):
             store.append(part)
     return ValidationSet(
         {k: (np.concatenate(p), np.concatenate(n)) for k, (p, n, _) in variants.items()},

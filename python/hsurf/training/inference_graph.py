@@ -160,7 +160,8 @@ class _LeanLocalAggregation(nn.Module):
         feats = [nnf.relu(pre)]  # [f_1] (rows, g)
         pooled = [self._max(feats[0])]
         last = len(self.pair_parts) - 1
-        for i, (pair_part, point_part) in enumerate(zip(self.pair_parts, self.point_parts)):
+        parts = zip(self.pair_parts, self.point_parts, strict=True)
+        for i, (pair_part, point_part) in enumerate(parts):
             # Input columns [f_l, ..., f_1]: one product per block of g columns, accumulated.
             y = self._pair_product(pair_part.weight_t, feats)
             if i == last:
@@ -259,7 +260,7 @@ class _LeanFitting(nn.Module):
         offsets = [shift / scale for scale, shift in affines]
         self.offset_stream = all(
             bool((scale > 0).all()) and bool(off.abs().max() <= self.MAX_OFFSET)
-            for (scale, _), off in zip(affines, offsets)
+            for (scale, _), off in zip(affines, offsets, strict=True)
         )
         # Input-column scales of conv_1 of each block and of conv_out (offset stream only).
         in_scale: list[Tensor | None] = [None] * (len(blocks) + 1)

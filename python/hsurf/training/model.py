@@ -312,7 +312,7 @@ class HyperSurfaceFitting(nn.Module):
         proj = nnf.linear(c, weight[:, :cp]) + nnf.linear(g, weight[:, cp:], bias).unsqueeze(2)
         projs = torch.split(proj, self.width, dim=-1)  # each (B, M, K, W)
         net = projs[0]
-        for blk, p in zip(self.blocks, projs[1:]):
+        for blk, p in zip(self.blocks, projs[1:], strict=True):
             net = blk(net, p)
         out = self.conv_out(_bn_relu(self.bn_out, net))  # (B, M, K, out)
         return out.max(dim=2).values
