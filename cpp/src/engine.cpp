@@ -180,7 +180,7 @@ void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t c
     for (const int64_t* i = first; i != last; ++i) row[static_cast<size_t>(*i)] = slot;
   }
   const std::vector<int64_t> seeds =
-      select_seeds(index, queries, count, reach, fast, options_.threads, &control);
+      select_seeds(index, queries, count, reach, fast, options_.threads, &copies, &control);
   control.check();
 
   const int64_t bs = std::min<int64_t>(batch_size_, std::max<int64_t>(1, seeds.size()));

@@ -60,17 +60,32 @@ CoincidentGroups coincident_groups(const KnnIndex& index, int threads,
 
 std::vector<int64_t> select_seeds(const KnnIndex& index, const int64_t* targets, int64_t count,
                                   int reach, const FastOptions& options, int /*threads*/,
-                                  const RunControl* control) {
+                                  const CoincidentGroups* copies, const RunControl* control) {
   const int64_t n = index.cloud().size();
   if (reach < 1 || reach > n) throw InputError("fast mode: reach must be in [1, cloud size]");
   if (options.coverage < 1) throw InputError("fast mode: coverage must be >= 1");
   const int64_t total = targets ? count : n;
+  // Coverage is counted per point, or per group of copies at its first member (`owner`); the
+  // seed whose patch last counted a group (`counted_by`) keeps a patch from counting it twice.
+  const bool grouped = copies && !copies->starts.empty();
+  std::vector<int64_t> owner, counted_by;
+  if (grouped) {
+    owner.resize(static_cast<size_t>(n));
+    std::iota(owner.begin(), owner.end(), int64_t{0});
+    for (size_t g = 0; g + 1 < copies->starts.size(); ++g)
+      for (int64_t k = copies->starts[g]; k < copies->starts[g + 1]; ++k)
+        owner[static_cast<size_t>(copies->members[k])] = copies->members[copies->starts[g]];
+    counted_by.assign(static_cast<size_t>(n), -1);
+  }
+  auto count_of = [&](int64_t i) -> size_t {
+    return static_cast<size_t>(grouped ? owner[static_cast<size_t>(i)] : i);
+  };
   // Coverage counts of target points only (others are -1 and never become seeds).
   std::vector<int32_t> covered(static_cast<size_t>(n), targets ? -1 : 0);
   if (targets)
     for (int64_t i = 0; i < count; ++i) {
       if (targets[i] < 0 || targets[i] >= n) throw InputError("fast mode: index out of range");
-      covered[static_cast<size_t>(targets[i])] = 0;
+      covered[count_of(targets[i])] = 0;
     }
   std::vector<int64_t> order(static_cast<size_t>(total));
   for (int64_t i = 0; i < total; ++i) order[i] = targets ? targets[i] : i;
@@ -86,12 +101,20 @@ std::vector<int64_t> select_seeds(const KnnIndex& index, const int64_t* targets,
     int64_t visited = 0;
     for (int64_t p : order) {
       if (control && (++visited & 4095) == 0) control->check();
-      if (covered[static_cast<size_t>(p)] > pass || is_seed[static_cast<size_t>(p)]) continue;
+      if (covered[count_of(p)] > pass || is_seed[static_cast<size_t>(p)]) continue;
       is_seed[static_cast<size_t>(p)] = 1;
+      const int64_t seed = static_cast<int64_t>(seeds.size());
       seeds.push_back(p);
       index.query_one(p, reach, nbr.data(), d2.data());
-      for (uint32_t j : nbr)
-        if (covered[j] >= 0) ++covered[j];
+      for (uint32_t j : nbr) {
+        const size_t c = count_of(j);
+        if (covered[c] < 0) continue;
+        if (grouped) {
+          if (counted_by[c] == seed) continue;
+          counted_by[c] = seed;
+        }
+        ++covered[c];
+      }
     }
   }
   return seeds;

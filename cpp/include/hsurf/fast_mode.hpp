@@ -15,6 +15,9 @@
 // Copies. Points with identical coordinates share one accumulator (coincident_groups), so they
 // get one normal: a seed's reach can end between two copies of a point (kNN ties go to the lower
 // index), and a copy that is a seed takes the seed head's prediction where the others do not.
+// For the same reason they share one coverage count, which a patch raises once however many of
+// the copies it holds: otherwise the copies beyond every patch's reach (all but the lowest
+// indices of a large group) would each become a seed, as in per-point mode.
 //
 // Smoothing. With `smoothing` = k > 1, the merged normals are then smoothed bilaterally over
 // each point's k nearest points (smoothing.hpp). For selected targets, fast mode first
@@ -54,10 +57,12 @@ struct CoincidentGroups {
 CoincidentGroups coincident_groups(const KnnIndex& index, int threads,
                                    const RunControl* control = nullptr);
 
-/// Seeds (cloud indices) covering `targets` (all points when null) under the rule above.
-/// Checks `control` (if given) for cancellation every few thousand points.
+/// Seeds (cloud indices) covering `targets` (all points when null) under the rule above, each
+/// group of `copies` (if given) counted as one point. Checks `control` (if given) for
+/// cancellation every few thousand points.
 std::vector<int64_t> select_seeds(const KnnIndex& index, const int64_t* targets, int64_t count,
                                   int reach, const FastOptions& options, int threads,
+                                  const CoincidentGroups* copies = nullptr,
                                   const RunControl* control = nullptr);
 
 }  // namespace hsurf
