@@ -218,6 +218,19 @@ def test_las_out_of_core_keeps_every_dimension_and_equals_in_memory(engine, tmp_
     check_exact(points, normals, engine.estimate(points), spy.sets)
 
 
+def test_progress_moves_within_a_tile(engine, tmp_path):
+    """A file of one tile (110k points) reports progress while its tile runs, not only when
+    the tile is done."""
+    src = shared_data("las", "autzen_trim.las")
+    calls = []
+    summary = process_las(src, tmp_path / "o.las", engine,
+                          progress=lambda done, total: calls.append((done, total)))
+    assert summary.tiles == 1
+    done = [d for d, _ in calls]
+    assert {t for _, t in calls} == {summary.points} and done[-1] == summary.points
+    assert done == sorted(done) and any(0 < d < summary.points for d in done), done[:20]
+
+
 def test_laz_in_laz_out_with_viewpoint(engine, tmp_path):
     laspy = laspy_module()
     if not laspy.LazBackend.detect_available():

@@ -673,8 +673,17 @@ class _Runner:
             stack.append((qxyz, qidx, max(wider, self._wider(0.0, qxyz)), True, False))
 
     def _estimate(self, cloud: Cloud, pos: np.ndarray, ids: np.ndarray) -> np.ndarray:
-        """Normals of cloud points `pos`; `ids` (n,) are the cloud's original indices."""
-        return self.engine.estimate(cloud, pos)
+        """Normals of cloud points `pos`; `ids` (n,) are the cloud's original indices. The
+        engine's progress within the call is passed on, so that a scene of one or a few large
+        tiles does not sit at 0 until its first tile is done."""
+        if self.progress is None:
+            return self.engine.estimate(cloud, pos)
+        report, done, total, share = self.progress, self.done, self.total, len(pos)
+
+        def within(part: int, of: int) -> None:
+            report(done + share * min(part, of) // max(of, 1), total)
+
+        return self.engine.estimate(cloud, pos, progress=within)
 
     def _radius(self, cloud: Cloud, pos: np.ndarray) -> np.ndarray:
         """(B,) float64 distance from each query to its P-th nearest point in `cloud`."""
