@@ -246,9 +246,32 @@ def test_unknown_extensions(tmp_path, model, sphere, capsys):
     assert run("normals", tmp_path / "mesh.obj", "-o", tmp_path / "o.ply", "--model", model) == 2
     assert "unknown point-cloud extension '.obj'" in error_line(capsys)
     assert run("normals", sphere[0], "-o", tmp_path / "o.obj", "--model", model) == 2
-    assert "unknown output extension '.obj'" in error_line(capsys)
+    line = error_line(capsys)
+    assert "unknown output extension '.obj'" in line
+    assert ".ply" in line and ".bin" not in line  # only outputs that can hold normals
     assert run("normals", sphere[0], "-o", tmp_path / "o.bin", "--model", model) == 2
     assert "cannot store normals" in error_line(capsys)
+
+
+def test_output_errors_found_before_any_work(tmp_path, model, sphere, monkeypatch, capsys):
+    """A file where the output's folder should be, a folder of other formats than LAS/LAZ,
+    and .laz when laspy has no LAZ backend (a broken install): one line, nothing written."""
+    import laspy
+
+    (tmp_path / "a_file").write_text("")
+    assert run("normals", sphere[0], "-o", tmp_path / "a_file" / "o.ply", "--model", model) == 2
+    assert "the output folder" in (line := error_line(capsys)) and "is a file, not a folder" in line
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    hsurf.write(scans / "one.ply", sphere[1])
+    assert run("normals", scans, "-o", tmp_path / "out", "--model", model) == 2
+    line = error_line(capsys)
+    assert "no LAS/LAZ input found in" in line and "one file at a time" in line
+    monkeypatch.setattr(laspy.LazBackend, "detect_available", staticmethod(lambda: ()))
+    assert run("normals", sphere[0], "-o", tmp_path / "o.laz", "--model", model) == 2
+    assert "writing LAZ needs a LAZ backend" in error_line(capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "model.onnx", "scans",
+                                                          "sphere.xyz"]
 
 
 @pytest.mark.parametrize("name, data, message", [

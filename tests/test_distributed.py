@@ -443,6 +443,14 @@ def test_cli_argument_errors(data, tmp_path, capsys):
         assert ("a Dask scheduler needs distributed: pip install 'hsurf[distributed]'"
                 in capsys.readouterr().err)
         assert not (tmp_path / "o").exists()
+    with pytest.MonkeyPatch.context() as patch:  # laspy without a LAZ backend: .laz outputs
+        patch.setattr(laspy.LazBackend, "detect_available", staticmethod(lambda: ()))
+        laz = tmp_path / "laz"
+        laz.mkdir()
+        (laz / "lone-star.laz").write_bytes(shared_data("las", "lone-star.laz").read_bytes())
+        with pytest.raises(hsurf.MissingDependencyError, match="needs a LAZ backend"):
+            process_tiles(laz, tmp_path / "o", model=data.model)
+        assert not (tmp_path / "o").exists()
     assert cli.main(["normals", str(tmp_path / "nothing*.las"), "-o", str(tmp_path / "o"),
                      "--model", str(data.model)]) == 2
     assert "no LAS/LAZ file matches" in capsys.readouterr().err

@@ -323,6 +323,11 @@ def test_bad_arguments(engine, tmp_path):
         process_las(src, tmp_path / "nowhere" / "o.las", engine)
     with pytest.raises(hsurf.PointCloudFileError, match=".las or .laz"):
         process_las(src, tmp_path / "o.ply", engine)
+    laspy = laspy_module()
+    with pytest.MonkeyPatch.context() as patch:  # a broken install: laspy without lazrs
+        patch.setattr(laspy.LazBackend, "detect_available", staticmethod(lambda: ()))
+        with pytest.raises(hsurf.MissingDependencyError, match="needs a LAZ backend"):
+            process_las(src, tmp_path / "o.laz", engine)
     with pytest.raises(hsurf.InputError, match="orient"):
         process_las(src, tmp_path / "o.las", engine, orient="outward")
     for orient in (None, "mst"):  # a viewpoint is not silently ignored

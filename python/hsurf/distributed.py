@@ -184,7 +184,10 @@ def find_inputs(inputs: str | os.PathLike[str] | Iterable[str | os.PathLike[str]
             raise InputError(f"{path}: no such file or folder")
         found.update(Path(os.path.abspath(p)) for p in matches)  # links keep their names
     if not found:
-        raise InputError("no LAS/LAZ input found")
+        folders = [str(item) for item in items if Path(item).is_dir()]
+        where = f" in {', '.join(folders)}" if folders else ""
+        raise InputError(f"no LAS/LAZ input found{where}: a folder is read as LAS/LAZ tiles "
+                         "(its *.las and *.laz); give other formats one file at a time")
     return sorted(found, key=str)
 
 
@@ -258,6 +261,9 @@ def process_tiles(
     paths = find_inputs(inputs)
     out = Path(output_dir).resolve()
     _check_names(paths, out)
+    laz = next((path for path in paths if path.suffix.lower() == ".laz"), None)
+    if laz is not None:  # each output is written in its input's format
+        las_io.check_laz_backend(out / laz.name)
     if not out.parent.is_dir():
         raise PointCloudFileError(f"{out}: the parent folder {out.parent} does not exist")
     if out.exists() and not out.is_dir():

@@ -49,7 +49,7 @@ from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
 from .io import las as las_io
-from .io.atomic import atomic_output, temporary_prefix
+from .io.atomic import atomic_output, no_folder, temporary_prefix
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
 
@@ -187,7 +187,8 @@ def process_las(
         raise PointCloudFileError(f"{src}: no such file")
     folder = dst.parent if str(dst.parent) else Path(".")
     if not folder.is_dir():
-        raise PointCloudFileError(f"{dst}: the output folder {folder} does not exist")
+        raise no_folder(dst, folder)
+    las_io.check_laz_backend(dst)
     if orient not in (None, "none", "viewpoint", "mst"):
         raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
     vp = viewpoint_for(orient, viewpoint)

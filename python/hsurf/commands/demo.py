@@ -47,9 +47,9 @@ def run(args: argparse.Namespace) -> int:
     if image_path is not None:
         folder = image_path.parent if str(image_path.parent) else Path(".")
         if not folder.is_dir():
-            from ..errors import PointCloudFileError
+            from ..io.atomic import no_folder
 
-            raise PointCloudFileError(f"{image_path}: the output folder {folder} does not exist")
+            raise no_folder(image_path, folder)
     scan = lidar_scan(seed=args.seed)
     print(f"synthetic LiDAR scan: {len(scan.points):,} points with exact normals")
     engine = Engine(model=args.model, threads=args.threads,

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
+from . import las
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
 from .atomic import atomic_output, check_destination
 from .formats import FORMATS, Format, format_for
@@ -89,13 +90,14 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
     where a file can be created, and (with `normals`) a format that stores normals. Returns the
     format; raises PointCloudFileError otherwise."""
     path = Path(path)
-    fmt = format_for(path, writing=True)
+    fmt = format_for(path, writing=True, normals=normals)
     check_destination(path)
     if normals and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "
             ".ply, .las/.laz, .pcd, .xyz or .npy"
         )
+    las.check_laz_backend(path)
     return fmt
 
 

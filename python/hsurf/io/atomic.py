@@ -37,13 +37,19 @@ def temporary_prefix(name: str) -> str:
     return f".{name}."
 
 
+def no_folder(path: Path, folder: Path) -> PointCloudFileError:
+    """The error for an output `path` whose `folder` is missing or is a file."""
+    what = "is a file, not a folder" if folder.exists() else "does not exist"
+    return PointCloudFileError(f"{path}: the output folder {folder} {what}")
+
+
 def check_destination(path: str | os.PathLike[str]) -> None:
     """Checks before any work that a file can be written at `path`: its folder exists and a
     file can be created in it, and `path` is not a folder. Raises PointCloudFileError."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
-        raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
+        raise no_folder(path, folder)
     if path.is_dir():
         raise PointCloudFileError(f"{path}: is a folder, not a file name")
     try:  # a folder this process may not write to (whatever the permission bits say)
@@ -64,7 +70,7 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
-        raise PointCloudFileError(f"{path}: the output folder {folder} does not exist")
+        raise no_folder(path, folder)
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=temporary_prefix(path.name),
                                         suffix=f".tmp{path.suffix}", dir=folder)

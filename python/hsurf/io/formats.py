@@ -43,12 +43,14 @@ def suffix_of(path: Path) -> str:
     return path.suffix.lower()
 
 
-def format_for(path: Path, writing: bool = False) -> Format:
-    """The format of `path` by extension; PointCloudFileError naming the known ones."""
+def format_for(path: Path, writing: bool = False, normals: bool = False) -> Format:
+    """The format of `path` by extension; PointCloudFileError naming the known ones (with
+    `normals`, only the outputs that store normals)."""
     suffix = suffix_of(path)
     fmt = _BY_SUFFIX.get(suffix)
     if fmt is None or (fmt.writer if writing else fmt.reader) is None:
-        known = sorted(s for s, f in _BY_SUFFIX.items() if (f.writer if writing else f.reader))
+        known = sorted(s for s, f in _BY_SUFFIX.items() if (f.writer if writing else f.reader)
+                       and (f.stores_normals or not normals))
         what = "output" if writing else "point-cloud"
         shown = f"'{suffix}'" if suffix else "(none)"
         raise PointCloudFileError(

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, PointCloudFileError
+from ..errors import InputError, MissingDependencyError, PointCloudFileError
 from ._common import NORMALS, READ_ERRORS, Attributes, normals_to_write, point_attributes
 
 SOURCE = "_las"
@@ -101,6 +101,20 @@ def check_point_data(path: Path, header: Any) -> None:
         raise PointCloudFileError(
             f"{path}: truncated or lying header: it declares {declared} points "
             f"({need} bytes with the header) but the file has {size} bytes"
+        )
+
+
+def check_laz_backend(path: Path) -> None:
+    """Refuses, before any work, a .laz `path` to write when laspy has no LAZ backend
+    (lazrs or laszip); hsurf depends on lazrs, so only a broken install lacks one."""
+    if path.suffix.lower() != ".laz":
+        return
+    import laspy
+
+    if not laspy.LazBackend.detect_available():
+        raise MissingDependencyError(
+            f"{path}: writing LAZ needs a LAZ backend for laspy, and none is installed: "
+            "pip install lazrs (or write .las)"
         )
 
 
