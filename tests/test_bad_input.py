@@ -557,6 +557,31 @@ def test_huge_budget_is_accepted(model_bytes, sphere):
     assert np.isfinite(engine.estimate(sphere)).all()
 
 
+def test_the_documented_limits_themselves_are_accepted(fast_bytes, sphere):
+    """threads = 1024 and fast_smoothing(_min) = 1024 are allowed (1025 is refused above)."""
+    assert len(hsurf.Cloud(sphere, threads=1024)) == len(sphere)
+    engine = hsurf.Engine(fast_bytes, mode="fast", threads=1024, fast_smoothing=1024,
+                          fast_smoothing_min=1024)
+    assert (engine.threads, engine.fast_smoothing, engine.fast_smoothing_min) == (1024, 1024,
+                                                                                  1024)
+
+
+def test_the_memory_budget_sizes_the_batch(model_bytes):
+    """A budget in MiB: the batch grows with it (this tiny model reaches its cap of 256
+    patches by 1 MiB), and each patch is given at least its own float32 coordinates."""
+    budgets = (0.01, 0.1, 1.0)
+    sizes = [hsurf.Engine(model_bytes, memory_budget_mb=mb).batch_size for mb in budgets]
+    assert sizes[0] < sizes[1] < sizes[2], sizes
+    for mb, size in zip(budgets, sizes, strict=True):
+        assert size == 1 or mb * 2**20 / size >= P * 3 * 4, (mb, size)
+        assert size * P * 3 * 4 <= mb * 2**20, (mb, size)
+
+
+def test_pca_normals_default_k_is_32(sphere):
+    np.testing.assert_array_equal(hsurf.pca_normals(sphere), hsurf.pca_normals(sphere, k=32))
+    assert not np.array_equal(hsurf.pca_normals(sphere), hsurf.pca_normals(sphere, k=16))
+
+
 @pytest.mark.parametrize("threads", [0, -1, 1025, 1.5, "4"])
 def test_bad_thread_counts_for_clouds(threads, sphere):
     with pytest.raises(hsurf.InputError, match="threads"):

@@ -234,6 +234,43 @@ def test_an_empty_cloud_gives_an_empty_cloud_in_every_format(tmp_path, model, ca
     assert not (tmp_path / "few_out.ply").exists()
 
 
+def test_las_to_las_faces_the_viewpoint_given(tmp_path, model, capsys):
+    """--viewpoint reaches the out-of-core LAS path: a viewpoint above a UTM-sized scene, not
+    the origin hundreds of kilometres away."""
+    laspy = pytest.importorskip("laspy")
+    src = shared_data("las", "simple.las")
+    a = laspy.read(src)
+    points = np.stack([a.x, a.y, a.z], axis=1)
+    viewpoint = points.mean(axis=0) + [0.0, 0.0, 500.0]
+    out = tmp_path / "o.las"
+    assert run("normals", src, "-o", out, "--model", model, "--quiet",
+               "--viewpoint", ",".join(str(v) for v in viewpoint)) == 0
+    b = laspy.read(out)
+    normals = np.stack([np.asarray(b[d]) for d in ("NormalX", "NormalY", "NormalZ")], axis=1)
+    finite = np.isfinite(normals).all(axis=1)
+    assert finite.mean() > 0.99
+    facing = np.einsum("ij,ij->i", normals[finite].astype(np.float64),
+                       viewpoint - points[finite])
+    assert np.all(facing >= 0)
+
+
+def test_memory_budget_gives_the_network_a_quarter(tmp_path, model, sphere, monkeypatch):
+    """--memory-budget is the run's working memory; the Engine's batches get a quarter."""
+    import hsurf.engine
+
+    budgets = []
+    init = hsurf.engine.Engine.__init__
+
+    def spy(self, *args, **kwargs):
+        budgets.append(kwargs.get("memory_budget_mb"))
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(hsurf.engine.Engine, "__init__", spy)
+    assert run("normals", sphere[0], "-o", tmp_path / "o.ply", "--model", model, "--quiet",
+               "--memory-budget", "400") == 0
+    assert budgets == [100.0]
+
+
 # --- errors: one line on stderr, exit code 2 --------------------------------------------------
 
 def test_missing_input(tmp_path, model, capsys):

@@ -130,6 +130,20 @@ def test_metrics_by_hand():
     for bad_t, bad_c in [([], []), ([5.0], [1.0]), ([5.0, 5.0], [1.0, 2.0]), ([0, 1], [1.0])]:
         with pytest.raises(ValueError, match="positive range"):
             pgp_auc(np.array(bad_t), np.array(bad_c))
+    # PGP counts errors strictly below each threshold: a tie is not good.
+    assert pgp(np.array([5.0, 10.0]))[5] == 0.0 and pgp(np.array([5.0, 10.0]))[10] == 50.0
+
+
+def test_angle_errors_do_not_need_unit_vectors():
+    """Estimates and ground truth of any length: only directions count (unoriented)."""
+    from hsurf.metrics import angle_errors
+
+    np.testing.assert_allclose(angle_errors(np.array([[0.0, 0, 2]]), np.array([[0.0, 0, 5]])),
+                               [0.0], atol=1e-6)
+    np.testing.assert_allclose(angle_errors(np.array([[1.0, 0, 0]]), np.array([[3.0, 3, 0]])),
+                               [45.0], atol=1e-6)
+    np.testing.assert_allclose(angle_errors(np.array([[0.0, 0, -3]]), np.array([[0.0, 0.5, 0.5]])),
+                               [45.0], atol=1e-6)
 
 
 def test_plane_lists_by_hand(folder):
@@ -373,6 +387,22 @@ def test_shape_without_usable_queries_is_skipped_with_a_reason(tmp_path):
     assert entry.shapes == ["good"] and list(entry.skipped) == ["blank"]
     assert "no query point with a ground-truth normal" in entry.skipped["blank"]
     assert math.isfinite(result.rmse_table()["PCA k=32"]["list"])
+
+
+def test_zero_ground_truth_normals_are_dropped_not_scored(tmp_path):
+    """Query points whose ground-truth normal is zero are left out (and counted), not scored
+    as 90-degree errors."""
+    from hsurf.training.data.pcpnet import Shape
+
+    points, normals = _sphere(2000, seed=6)
+    queries = np.arange(0, 2000, 10)
+    blanked = normals.copy()
+    blanked[queries[:10]] = 0.0
+    whole = evaluate_shape(Shape("s", points, normals, queries), pca_k=(32,), threads=1)
+    cut = evaluate_shape(Shape("s", points, blanked, queries), pca_k=(32,), threads=1)
+    assert (whole.dropped, cut.dropped) == (0, 10)
+    np.testing.assert_array_equal(cut.query_indices, queries[10:])
+    np.testing.assert_allclose(cut.errors["PCA k=32"], whole.errors["PCA k=32"][10:])
 
 
 # ---------------------------------------------------------------------------

@@ -699,3 +699,84 @@ def test_open3d_interop(pca_model_bytes):
     np.testing.assert_allclose(np.asarray(result.normals), engine.estimate(points), atol=1e-7)
     np.testing.assert_array_equal(np.asarray(result.colors), colours)
     assert not interop.from_open3d(o3d.geometry.PointCloud())[0].size
+
+
+# --- written values that a wrong conversion would change (gaps found by mutation testing) ------
+
+def test_ascii_pcd_writes_packed_colours_as_pcl_integers(tmp_path):
+    """PCL's convention: packed rgb/rgba as the unsigned 32-bit integer, also where its bits
+    are a float NaN (alpha 255 with red >= 128)."""
+    points, _ = cloud(3)
+    rgba = np.array([0xFF8040FF, 0x00102030, 5], np.uint32).view(np.float32)
+    hsurf.write(tmp_path / "c.pcd", points, attributes={"rgba": rgba}, encoding="ascii")
+    rows = (tmp_path / "c.pcd").read_text().splitlines()[-3:]
+    assert [row.split()[-1] for row in rows] == ["4286595327", "1056816", "5"]
+    _, attributes = hsurf.read(tmp_path / "c.pcd")
+    np.testing.assert_array_equal(attributes["rgba"].view(np.uint32), rgba.view(np.uint32))
+
+
+def test_short_vectors_in_columns_3_to_5_are_not_taken_for_normals(tmp_path):
+    """x y z r g b with colours in 0..1: columns 3..5 stay attributes, values unchanged."""
+    points, _ = cloud(20)
+    table = np.column_stack([points, np.full((20, 3), 0.2)])
+    for name in ("c.npy", "c.xyz"):
+        path = tmp_path / name
+        if name.endswith(".npy"):
+            np.save(path, table)
+        else:
+            np.savetxt(path, table)
+        _, attributes = hsurf.read(path)
+        assert "normals" not in attributes, name
+        for j in (3, 4, 5):
+            np.testing.assert_array_equal(attributes[f"column_{j}"], table[:, j])
+
+
+def test_wide_integers_and_range_limits_keep_their_values(tmp_path):
+    """int64 beyond 32 bits in PLY; the top of a LAS dimension's range stays in the standard
+    field (not moved to <name>_extra)."""
+    points, _ = cloud(3)
+    ids = np.array([2**40, -(2**40), 5], np.int64)
+    hsurf.write(tmp_path / "w.ply", points, attributes={"ids": ids})
+    np.testing.assert_array_equal(hsurf.read(tmp_path / "w.ply")[1]["ids"], ids)
+    limits = {"intensity": np.array([0, 65535, 7], np.uint16),
+              "classification": np.array([0, 255, 3], np.uint8)}
+    hsurf.write(tmp_path / "w.las", points * 10, attributes=limits)
+    _, attributes = hsurf.read(tmp_path / "w.las")
+    assert not [name for name in attributes if name.endswith("_extra")]
+    for name, values in limits.items():
+        np.testing.assert_array_equal(attributes[name], values)
+
+
+def test_structured_npy_normals_are_float32(tmp_path):
+    fields = [(c, "f8") for c in ("x", "y", "z", "nx", "ny", "nz")]
+    table = np.zeros(3, dtype=fields)
+    table["x"], table["nz"] = [0.0, 1.0, 2.0], 1.0
+    np.save(tmp_path / "s.npy", table)
+    normals = hsurf.read(tmp_path / "s.npy")[1]["normals"]
+    assert normals.dtype == np.float32
+    np.testing.assert_array_equal(normals, np.tile(np.float32([0, 0, 1]), (3, 1)))
+
+
+def test_organised_pcd_cut_to_fewer_points_is_written_unorganised(tmp_path):
+    """A 4 x 3 organised cloud cut to 6 points: WIDTH 6, HEIGHT 1, and it reads back."""
+    points, _ = cloud(12)
+    header = ("VERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\n"
+              "HEIGHT 3\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 12\nDATA ascii\n")
+    rows = "\n".join(" ".join(str(float(v)) for v in row) for row in points)
+    (tmp_path / "o.pcd").write_text(header + rows + "\n")
+    read, attributes = hsurf.read(tmp_path / "o.pcd")
+    assert attributes["_pcd_size"] == (4, 3)
+    hsurf.write(tmp_path / "six.pcd", read[:6], attributes=attributes)
+    back, again = hsurf.read(tmp_path / "six.pcd")
+    np.testing.assert_array_equal(back, read[:6])
+    assert again["_pcd_size"] == (6, 1)
+
+
+def test_las_written_with_its_source_alone_keeps_every_dimension(tmp_path):
+    """attributes={"_las": source}: the dimensions come from the source's raw records."""
+    src = shared_data("las", "simple.las")
+    points, attributes = hsurf.read(src)
+    hsurf.write(tmp_path / "w.las", points, attributes={io.LAS_SOURCE: attributes[io.LAS_SOURCE]})
+    _, back = hsurf.read(tmp_path / "w.las")
+    for name in ("intensity", "classification", "gps_time", "return_number", "red"):
+        np.testing.assert_array_equal(back[name], attributes[name], err_msg=name)

@@ -76,6 +76,9 @@ def test_viewpoint_defaults_to_the_origin_and_keeps_nan_rows():
 
 def test_bad_arguments_are_input_errors():
     pts, normals = noisy_sphere(100)
+    for bad in ((np.nan, 0, 0), (0, 0, np.inf)):  # NaN would flip nothing, silently
+        with pytest.raises(hsurf.InputError, match="viewpoint"):
+            orient_normals(pts, normals, viewpoint=bad)
     with pytest.raises(hsurf.InputError, match="method"):
         orient_normals(pts, normals, method="towards")
     with pytest.raises(hsurf.InputError, match="shape"):

@@ -330,6 +330,9 @@ def test_bad_arguments(engine, tmp_path):
             process_las(src, tmp_path / "o.laz", engine)
     with pytest.raises(hsurf.InputError, match="orient"):
         process_las(src, tmp_path / "o.las", engine, orient="outward")
+    with pytest.raises(hsurf.InputError, match="viewpoint"):
+        process_las(src, tmp_path / "o.las", engine, orient="viewpoint",
+                    viewpoint=(np.inf, 0, 0))
     for orient in (None, "mst"):  # a viewpoint is not silently ignored
         with pytest.raises(hsurf.InputError, match="viewpoint is only used"):
             process_las(src, tmp_path / "o.las", engine, orient=orient, viewpoint=(1, 2, 3))
