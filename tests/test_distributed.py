@@ -235,6 +235,59 @@ def test_rerun_after_a_partial_run_does_only_the_missing_tiles(data, client, tmp
     assert len(touched.done) == 5 and not touched.skipped
 
 
+def test_resume_redoes_outputs_that_new_options_or_a_new_neighbour_change(data, client,
+                                                                          tmp_path):
+    """A re-run skips an output only if it would come out the same: other options (here an
+    orientation) or a new input whose points reach its halo make it stale. Temporaries that
+    killed tasks left beside this run's outputs are removed, others are not."""
+    from hsurf.io.atomic import temporary_prefix
+
+    folder, out = tmp_path / "in", tmp_path / "out"
+    folder.mkdir()
+    (folder / "autzen_0.las").write_bytes((data.tiles / "autzen_0.las").read_bytes())
+    (out / WORK_FOLDER / "done").mkdir(parents=True)
+    stale = [out / f"{temporary_prefix('autzen_0.las')}x1.tmp.las",
+             out / WORK_FOLDER / "done" / f"{temporary_prefix('autzen_0.las.json')}x2.tmp.json"]
+    other = out / f"{temporary_prefix('other.las')}x3.tmp.las"
+    for path in stale + [other]:
+        path.write_bytes(b"left by a killed task")
+    run = dict(model=data.model, scheduler=client, memory_budget_mb=BUDGET)
+    assert len(process_tiles(folder, out, **run).done) == 1
+    assert not any(path.exists() for path in stale) and other.exists()
+    assert len(process_tiles(folder, out, **run).skipped) == 1
+    oriented = dict(run, orient="viewpoint", viewpoint=(0.0, 0.0, 1e4))
+    again = process_tiles(folder, out, **oriented)
+    assert [r.input.name for r in again.done] == ["autzen_0.las"] and not again.skipped
+    # autzen_1 lies north of autzen_0, along the median y: its points reach autzen_0's halo.
+    (folder / "autzen_1.las").write_bytes((data.tiles / "autzen_1.las").read_bytes())
+    grown = process_tiles(folder, out, **oriented)
+    assert sorted(r.input.name for r in grown.done) == ["autzen_0.las", "autzen_1.las"]
+    assert not grown.skipped
+
+
+def test_retry_accounting():
+    """`retries` extra attempts, no more, no fewer; a failure the backend retried itself
+    reports every attempt, and a cell's error names the cell."""
+    from hsurf.distributed import _Job, _Orchestrator
+
+    def orchestrator(retries: int) -> _Orchestrator:
+        return _Orchestrator({"files": [{"path": "x.las"}]}, "", retries=retries,
+                             progress=None)
+
+    once = orchestrator(retries=1)
+    once._retry_or_fail(_Job("whole", 0, attempts=1), "boom", "")
+    assert len(once.queue) == 1 and not once.failed  # the one retry
+    once._retry_or_fail(_Job("whole", 0, attempts=2), "boom", "")
+    assert once.failed["x.las"].attempts == 2 and once.failed["x.las"].error == "boom"
+    dask = orchestrator(retries=2)
+    dask._retry_or_fail(_Job("part", 0, part=3, attempts=1), "lost", "", retried=True)
+    assert not dask.queue
+    assert (dask.failed["x.las"].attempts, dask.failed["x.las"].error) == (3, "cell 3: lost")
+    final = orchestrator(retries=2)
+    final._retry_or_fail(_Job("whole", 0, attempts=1), "damaged", "", final=True)
+    assert not final.queue and final.failed["x.las"].attempts == 1
+
+
 def test_a_tile_that_always_fails_is_reported_and_the_others_complete(data, client, tmp_path):
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -304,6 +357,8 @@ def test_only_errors_about_the_data_go_unretried():
     assert _repeats(caught(file_error("a neighbouring file"), file_error("x.las: damaged")))
     assert not _repeats(caught(file_error("x.las: cannot write"), OSError(28, "disk full")))
     assert not _repeats(caught(hsurf.InputError("x"), FileNotFoundError("gone")))
+    nested = caught(file_error("a"), caught(hsurf.InputError("b"), OSError(28, "disk full")))
+    assert not _repeats(nested)  # an OSError two causes down is still the system's
     assert not _repeats(caught(RuntimeError("worker lost")))
 
 
@@ -462,6 +517,17 @@ def test_cli_argument_errors(data, tmp_path, capsys):
     (tmp_path / "link").symlink_to(data.tiles, target_is_directory=True)
     with pytest.raises(hsurf.InputError, match="holds this input"):
         process_tiles(tmp_path / "link", data.tiles, model=data.model)
+    # A link to a file in the output folder, and a link in the output folder to elsewhere.
+    linked, held = tmp_path / "linked", tmp_path / "held"
+    linked.mkdir()
+    held.mkdir()
+    (held / "a.las").write_bytes(src.read_bytes())
+    (linked / "a.las").symlink_to(held / "a.las")
+    with pytest.raises(hsurf.InputError, match="holds this input"):
+        process_tiles(linked, held, model=data.model)
+    (held / "b.las").symlink_to(src)
+    with pytest.raises(hsurf.InputError, match="holds this input"):
+        process_tiles(held / "b.las", held, model=data.model)
     before = sorted(p.name for p in tmp_path.iterdir())
     (tmp_path / "a_file").write_text("")
     checks = [

@@ -341,6 +341,7 @@ def test_cli_heatmap_of_a_shape_outside_the_lists(folder, tmp_path, capsys):
 @pytest.mark.parametrize("extra, message", [
     (["--lists", "nope"], "list file not found"),
     (["--lists", "planes", "--heatmap", "ghost"], "not in"),
+    (["--lists", "planes", "--heatmap-png", "h.png"], "--heatmap-png needs --heatmap"),
 ])
 def test_cli_errors(folder, capsys, extra, message):
     assert cli.main(["eval", str(folder), "--threads", "1", *extra]) == 2

@@ -780,3 +780,39 @@ def test_las_written_with_its_source_alone_keeps_every_dimension(tmp_path):
     _, back = hsurf.read(tmp_path / "w.las")
     for name in ("intensity", "classification", "gps_time", "return_number", "red"):
         np.testing.assert_array_equal(back[name], attributes[name], err_msg=name)
+
+
+def test_csv_is_written_with_commas(tmp_path):
+    """Spreadsheets and pandas read .csv by its commas (hsurf reads either)."""
+    points, normals = cloud(5)
+    hsurf.write(tmp_path / "c.csv", points, normals)
+    lines = (tmp_path / "c.csv").read_text().splitlines()
+    assert lines[0].replace(" ", "") == lines[0] and lines[0].count(",") == 5
+    assert all(line.count(",") == 5 and " " not in line for line in lines[1:])
+
+
+def test_bin_column_layouts(tmp_path):
+    """A 6-column scan (ScanNet-style, world frame) has no sensor viewpoint; 12 columns read
+    and written back keep their order, byte for byte."""
+    rows = np.random.default_rng(3).random((10, 12)).astype("<f4")
+    rows[:, :6].tofile(tmp_path / "six.bin")
+    assert "_viewpoint" not in hsurf.read(tmp_path / "six.bin", columns=6)[1]
+    rows.tofile(tmp_path / "twelve.bin")
+    points, attributes = hsurf.read(tmp_path / "twelve.bin", columns=12)
+    hsurf.write(tmp_path / "back.bin", points, attributes=attributes)
+    assert (tmp_path / "back.bin").read_bytes() == (tmp_path / "twelve.bin").read_bytes()
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".las"])  # the formats that keep attributes
+def test_a_non_numeric_attribute_is_an_input_error(tmp_path, suffix):
+    with pytest.raises(InputError, match="must be numeric"):
+        hsurf.write(tmp_path / f"o{suffix}", np.zeros((3, 3)), None,
+                    {"label": np.array(list("abc"))})
+    assert not list(tmp_path.iterdir())
+
+
+def test_nan_columns_are_not_normals():
+    from hsurf.io._common import looks_like_normals
+
+    assert not looks_like_normals(np.full((4, 3), np.nan))
+    assert looks_like_normals(np.array([[0, 0, 1.0], [np.nan] * 3]))

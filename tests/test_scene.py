@@ -181,6 +181,9 @@ def test_estimate_tiled_input_checks(engine):
         estimate_tiled(engine, np.zeros((P - 1, 3)))
     with pytest.raises(hsurf.InputError, match="tile_size"):
         estimate_tiled(engine, np.random.default_rng(0).random((100, 3)), tile_size=-1.0)
+    with pytest.raises(hsurf.InputError, match="more than"):  # not silently coarsened
+        estimate_tiled(engine, np.random.default_rng(0).random((100, 3)) * 1000,
+                       tile_size=0.1)
 
 
 # --- out of core: LAS / LAZ --------------------------------------------------------------
@@ -229,6 +232,23 @@ def test_progress_moves_within_a_tile(engine, tmp_path):
     done = [d for d, _ in calls]
     assert {t for _, t in calls} == {summary.points} and done[-1] == summary.points
     assert done == sorted(done) and any(0 < d < summary.points for d in done), done[:20]
+
+
+def test_a_file_with_normals_gets_them_replaced_not_added(engine, tmp_path):
+    """Run on its own output: NormalX/Y/Z are overwritten in place (no second set)."""
+    laspy = laspy_module()
+    first = tmp_path / "a.las"
+    process_las(shared_data("las", "vegetation_1_3.las"), first, engine)
+    las = laspy.read(first)
+    las.NormalX = np.full(len(las.points), 5.0, dtype=np.float32)  # not a normal: replaced
+    las.write(tmp_path / "a5.las")
+    process_las(tmp_path / "a5.las", tmp_path / "b.las", engine)
+    again = laspy.read(tmp_path / "b.las")
+    names = list(again.point_format.dimension_names)
+    assert [names.count(d) for d in scene.NORMAL_DIMENSIONS] == [1, 1, 1]
+    assert again.header.point_format.size == las.header.point_format.size
+    for name in scene.NORMAL_DIMENSIONS:  # the same points: the same normals as the first run
+        np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(laspy.read(first)[name]))
 
 
 def test_laz_in_laz_out_with_viewpoint(engine, tmp_path):

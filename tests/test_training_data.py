@@ -538,3 +538,22 @@ def test_bunny_mesh_sampling() -> None:
     np.testing.assert_allclose(np.linalg.norm(sample.normals, axis=1), 1.0, atol=1e-6)
     normalized = sample.normalized(1.0)
     assert bounding_box_diagonal(normalized.points) == pytest.approx(1.0)
+
+
+def test_stripes_start_at_their_phase_and_noise_scales_with_the_reference():
+    from hsurf.training.data.corruption import add_gaussian_noise, striped_keep_probability
+
+    x = np.r_[0.0, np.linspace(0.005, 0.995, 100), 1.0]  # positions along x, in [0, 1]
+    line = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    east = np.array([1.0, 0.0, 0.0])
+    first = striped_keep_probability(line, east, n_stripes=1, stripe_fraction=0.5, phase=0.0)
+    second = striped_keep_probability(line, east, n_stripes=1, stripe_fraction=0.5, phase=0.5)
+    inner = slice(0, -1)  # the far end, position 1, is the next period's start
+    np.testing.assert_array_equal((first < 1.0)[inner], (x < 0.5)[inner])
+    np.testing.assert_array_equal((second < 1.0)[inner], (x >= 0.5)[inner])
+    # Noise is a fraction of the reference's diagonal, not of the subset being displaced.
+    cube = np.random.default_rng(0).random((4000, 3)) * 10.0
+    subset = cube[:200] * 0.01  # a tiny patch of it
+    moved = add_gaussian_noise(np.random.default_rng(1), subset, 0.01, reference_points=cube)
+    diagonal = np.linalg.norm(cube.max(axis=0) - cube.min(axis=0))
+    assert np.std(moved - subset) == pytest.approx(0.01 * diagonal, rel=0.1)
