@@ -214,6 +214,7 @@ def test_las_out_of_core_keeps_every_dimension_and_equals_in_memory(engine, tmp_
     summary = process_las(src, out, engine, memory_budget_mb=8, chunk_points=25_000,
                           progress=lambda done, total: calls.append(done))
     assert summary.points == 110_000 and summary.tiles >= 10
+    assert summary.recomputed == spy.runner.recomputed
     assert calls[-1] == 110_000
     assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]  # no temporary files left
     a, _, normals = assert_same_points(laspy, src, out)
