@@ -3,7 +3,8 @@
 Formats: ``.xyz``/``.txt``/``.pts``/``.csv`` (text tables), ``.ply`` (plyfile), ``.las``/``.laz``
 (laspy + lazrs), ``.pcd`` (ascii, binary, binary_compressed), ``.npy``, ``.bin`` (raw float32
 LiDAR scans: KITTI/Velodyne x y z intensity by default). The attribute conventions are in
-:mod:`hsurf.io._common`; each format's module documents what it reads and writes.
+:mod:`hsurf.io._common`; each format's module documents what it reads and writes, and
+:mod:`hsurf.io.colours` how colours change convention from one format to another.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
-from . import las
+from . import colours, las
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
 from .atomic import atomic_output, check_destination
 from .formats import FORMATS, Format, format_for
@@ -116,7 +117,9 @@ def write(
             format allows it; LAS: quantised with the source's or a chosen scale and offset).
         normals: optional (N, 3) normals (stored as float32); None stores
             ``attributes["normals"]`` if present.
-        attributes: per-point arrays and metadata as returned by :func:`read`.
+        attributes: per-point arrays and metadata as returned by :func:`read`; colours are
+            converted to the format's convention where that is lossless
+            (:mod:`hsurf.io.colours`).
         options: format options: PLY ``ascii=True``; PCD ``encoding="binary" | "ascii" |
             "binary_compressed"``; LAS ``compress=`` (default: by suffix .laz).
     Raises:
@@ -151,6 +154,7 @@ def write(
             del attributes[NORMALS]
         else:
             raise InputError(f"attributes['normals'] must have shape {points.shape}")
+    attributes = colours.for_format(fmt.name, attributes)
     with atomic_output(path) as tmp:
         try:
             fmt.writer(tmp, points, normals, attributes, **options)  # type: ignore[misc]
