@@ -529,6 +529,22 @@ def test_info_prints_the_runtime_the_metadata_and_the_default_mode(tmp_path, mod
     assert "fast_smoothing 128, fast_smoothing_min 0)" in out
 
 
+def test_info_on_the_default_model_cuts_long_values(capsys):
+    """The shipped model's training record (thousands of characters) is cut at 200."""
+    from hsurf.engine import Engine
+
+    metadata = Engine(threads=1).metadata
+    assert run("info") == 0
+    lines = {line.split(" = ")[0].strip(): line for line in capsys.readouterr().out.splitlines()
+             if " = " in line}
+    for key, value in metadata.items():
+        if len(value) < 200:
+            assert lines[key] == f"  {key} = {value}"
+        else:
+            assert lines[key] == f"  {key} = {value[:200]}..."
+    assert len(metadata["hsurf.training"]) > 1000 and len(metadata["hsurf.patch_size"]) < 10
+
+
 def test_a_missing_optional_package_is_a_one_line_error(tmp_path, monkeypatch, capsys):
     """hsurf train / export without torch (a plain `pip install .`) name the extra to install."""
     import importlib.util

@@ -397,6 +397,32 @@ def test_local_pool_splits_one_huge_file_survives_a_killed_process(data, tmp_pat
     assert_clean(out, ["autzen_trim.las", "simple.las"])
 
 
+def test_a_split_file_resumes_from_its_finished_cells(data, tmp_path):
+    """A run that stops after a split file's cells (here its output cannot be written: a
+    folder stands in its place) keeps their records; the re-run only assembles the output
+    from them, without the model, and gives the same normals as an uninterrupted run."""
+    autzen = shared_data("las", "autzen_trim.las")
+    out = tmp_path / "out"
+    (out / "autzen_trim.las").mkdir(parents=True)
+    inputs = [autzen, data.tiles / "simple.las"]
+    first = process_tiles(inputs, out, model=data.model, workers=1, memory_budget_mb=BUDGET,
+                          split_points=30_000, retries=0)
+    assert [f.input.name for f in first.failed] == ["autzen_trim.las"]
+    assert "Is a directory" in first.failed[0].error
+    assert [r.input.name for r in first.done] == ["simple.las"]
+    cells = sorted(p.name for p in (out / WORK_FOLDER / "parts" / "autzen_trim.las").iterdir())
+    assert len(cells) >= 8 and len(cells) % 2 == 0  # k.bin and k.json for each cell
+    (out / "autzen_trim.las").rmdir()
+    again = process_tiles(inputs, out, model=data.model, workers=1, memory_budget_mb=BUDGET,
+                          split_points=30_000, retries=0)
+    assert again.ok and [p.name for p in again.skipped] == ["simple.las"]
+    (result,) = again.done
+    assert result.input.name == "autzen_trim.las"
+    assert result.cells == len(cells) // 2 and result.model_loads == 0
+    assert_equals_reference(data, out, ["autzen_trim.las"])
+    assert_clean(out, ["autzen_trim.las", "simple.las"])
+
+
 @pytest.mark.parametrize("own_scratch", [False, True], ids=["default-scratch", "--scratch"])
 def test_sigint_to_the_client_alone_stops_the_pool_at_once(tmp_path, own_scratch):
     """SIGINT sent to the client's process only (a scheduler's or a script's kill, not a

@@ -680,6 +680,39 @@ def test_without_open3d_interop_names_the_package(monkeypatch):
         interop.to_open3d(np.zeros((3, 3)))
 
 
+def test_open3d_interop_checks_its_input_before_needing_open3d(monkeypatch):
+    """Shapes are checked first (a wrong call is reported as such wherever it runs), and
+    from_open3d reads any object with Open3D's PointCloud interface."""
+    import sys
+    from types import SimpleNamespace
+
+    from hsurf import interop
+
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    with pytest.raises(InputError, match=r"points must have shape \(N, 3\), got \(3, 2\)"):
+        interop.to_open3d(np.zeros((3, 2)))
+    with pytest.raises(InputError, match=r"normals must have shape \(3, 3\), got \(2, 3\)"):
+        interop.to_open3d(np.zeros((3, 3)), normals=np.zeros((2, 3)))
+    with pytest.raises(InputError, match=r"colors must have shape \(3, 3\), got \(3,\)"):
+        interop.to_open3d(np.zeros((3, 3)), colors=np.zeros(3))
+    with pytest.raises(InputError, match="expected an open3d.geometry.PointCloud, got ndarray"):
+        interop.from_open3d(np.zeros((3, 3)))
+    points, normals = cloud(5)
+    colours = np.linspace(0, 1, 15).reshape(5, 3)
+    duck = SimpleNamespace(points=points.tolist(), normals=normals.tolist(),
+                           colors=colours.tolist(), has_normals=lambda: True,
+                           has_colors=lambda: False)
+    back, attributes = interop.from_open3d(duck)
+    assert back.dtype == np.float64 and back.flags.writeable
+    np.testing.assert_array_equal(back, points)
+    assert attributes["normals"].dtype == np.float32 and "colors" not in attributes
+    np.testing.assert_array_equal(attributes["normals"], normals)
+    duck.has_colors = lambda: True
+    np.testing.assert_array_equal(interop.from_open3d(duck)[1]["colors"], colours)
+    bare = interop.from_open3d(SimpleNamespace(points=np.zeros((0, 3))))
+    assert bare[0].shape == (0, 3) and bare[1] == {}
+
+
 def test_open3d_interop(pca_model_bytes):
     o3d = _open3d()
     from hsurf import interop
@@ -745,6 +778,33 @@ def test_wide_integers_and_range_limits_keep_their_values(tmp_path):
     assert not [name for name in attributes if name.endswith("_extra")]
     for name, values in limits.items():
         np.testing.assert_array_equal(attributes[name], values)
+
+
+def test_structured_npy_fields(tmp_path):
+    """Numeric and bool fields become attributes, a (k,)-shaped field an (N, k) one; strings
+    are left out; nx and ny without nz are attributes, not normals; the shape and the
+    fields x, y, z are checked."""
+    fields = [("x", "f8"), ("y", "f4"), ("z", "i4"), ("nx", "f4"), ("ny", "f4"),
+              ("rgb", "u1", (3,)), ("tag", "U4"), ("ok", "?"), ("m", "f4", (2, 2))]
+    table = np.zeros(4, dtype=fields)
+    table["x"], table["z"], table["nx"] = [0.5, 1, 2, 3], [7, 8, 9, 10], 0.25
+    table["rgb"] = np.arange(12).reshape(4, 3)
+    table["ok"] = [True, False, True, True]
+    np.save(tmp_path / "s.npy", table)
+    points, attributes = hsurf.read(tmp_path / "s.npy")
+    assert points.dtype == np.float64
+    np.testing.assert_array_equal(points[:, 0], [0.5, 1, 2, 3])
+    np.testing.assert_array_equal(points[:, 2], [7, 8, 9, 10])
+    assert list(attributes) == ["nx", "ny", "rgb", "ok"]
+    np.testing.assert_array_equal(attributes["nx"], 0.25)
+    np.testing.assert_array_equal(attributes["rgb"], np.arange(12).reshape(4, 3))
+    np.testing.assert_array_equal(attributes["ok"], table["ok"])
+    np.save(tmp_path / "grid.npy", np.zeros((2, 2), dtype=[(c, "f8") for c in "xyz"]))
+    with pytest.raises(PointCloudFileError, match=r"grid.npy: .* needs shape \(N,\)"):
+        hsurf.read(tmp_path / "grid.npy")
+    np.save(tmp_path / "flat.npy", np.zeros(3, dtype=[("x", "f8"), ("y", "f8"), ("h", "f8")]))
+    with pytest.raises(PointCloudFileError, match=r"flat.npy: .*fields \('x', 'y', 'h'\)"):
+        hsurf.read(tmp_path / "flat.npy")
 
 
 def test_structured_npy_normals_are_float32(tmp_path):

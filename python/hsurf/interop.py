@@ -32,18 +32,20 @@ def to_open3d(
 ) -> Any:
     """An ``open3d.geometry.PointCloud`` of (N, 3) points, optional (N, 3) normals and (N, 3)
     colours in [0, 1] (all stored by Open3D as float64)."""
-    o3d = _open3d()
     array = np.asarray(points, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] != 3:
         raise InputError(f"points must have shape (N, 3), got {array.shape}")
+    extra: dict[str, np.ndarray] = {}
+    for name, values in (("normals", normals), ("colors", colors)):
+        if values is not None:
+            extra[name] = np.asarray(values, dtype=np.float64)
+            if extra[name].shape != array.shape:
+                raise InputError(f"{name} must have shape {array.shape}, got "
+                                 f"{extra[name].shape}")
+    o3d = _open3d()
     cloud = o3d.geometry.PointCloud()
     cloud.points = o3d.utility.Vector3dVector(np.ascontiguousarray(array))
-    for name, values in (("normals", normals), ("colors", colors)):
-        if values is None:
-            continue
-        values = np.asarray(values, dtype=np.float64)
-        if values.shape != array.shape:
-            raise InputError(f"{name} must have shape {array.shape}, got {values.shape}")
+    for name, values in extra.items():
         setattr(cloud, name, o3d.utility.Vector3dVector(np.ascontiguousarray(values)))
     return cloud
 

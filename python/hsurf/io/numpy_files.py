@@ -2,9 +2,10 @@
 
 Reading: columns 3..5 of a plain array become ``"normals"`` when they are unit vectors (or the
 array has no rows), other columns ``column_<i>``; a structured array's fields nx, ny, nz
-become ``"normals"`` and its other fields attributes of the same name. Writing: (N, 3)
-float64, or (N, 6) float64 with the normals in columns 3..5 (other attributes are not
-written).
+become ``"normals"`` and its other numeric or bool fields attributes of the same name ((N,)
+or, for a field of shape (k,), (N, k); fields of other kinds, such as strings, are left out).
+Writing: (N, 3) float64, or (N, 6) float64 with the normals in columns 3..5 (other
+attributes are not written).
 """
 
 from __future__ import annotations
@@ -26,11 +27,14 @@ def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attribut
         )
     points = np.column_stack([data[k].astype(np.float64) for k in "xyz"])
     attributes: Attributes = {}
+    taken = {"x", "y", "z"}
     if {"nx", "ny", "nz"} <= set(names):
         attributes[NORMALS] = np.column_stack([data[k] for k in ("nx", "ny", "nz")]).astype(
             np.float32)
+        taken |= {"nx", "ny", "nz"}
     for name in names:
-        if name not in ("x", "y", "z", "nx", "ny", "nz") and data.dtype[name].kind in "biuf":
+        field = data.dtype[name]
+        if name not in taken and field.base.kind in "biuf" and len(field.shape) <= 1:
             attributes[name] = np.ascontiguousarray(data[name])
     return points, attributes
 
