@@ -6,6 +6,7 @@ import os
 import struct
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,6 +192,51 @@ def test_ply_ascii_binary_big_endian_and_attributes(tmp_path):
     np.testing.assert_array_equal(back[:, 0], [0, 1, 0, 0])
     np.testing.assert_array_equal(got["quality"], [1, 2, 3, 4])
     assert got["quality"].dtype.isnative
+
+
+@pytest.mark.parametrize("suffix", [".xyz", ".pts", ".csv", ".ply", ".las", ".laz", ".pcd",
+                                    ".npy", ".bin"])
+def test_every_read_error_names_its_file(tmp_path, suffix):
+    """Damaged copies of a good file (cut at several places, bytes overwritten, garbage):
+    whatever is raised is a PointCloudFileError whose message begins with the file's path."""
+    points, normals = cloud(200)
+    good = tmp_path / f"good{suffix}"
+    hsurf.write(good, points, None if suffix == ".bin" else normals)
+    raw = good.read_bytes()
+    gen = np.random.default_rng(len(suffix))
+    damaged = {f"cut{i}": raw[:int(len(raw) * f)] for i, f in enumerate((0.021, 0.303, 0.771))}
+    damaged["garbage"] = gen.integers(0, 256, 3000).astype(np.uint8).tobytes()
+    for i in range(4):
+        flipped = bytearray(raw)
+        at = gen.integers(0, min(len(raw), 400), 8)
+        flipped[at[0]:at[0] + 8] = gen.integers(0, 256, 8).astype(np.uint8).tobytes()
+        damaged[f"flip{i}"] = bytes(flipped)
+    errors = 0
+    for name, data in damaged.items():
+        path = tmp_path / f"{name}{suffix}"
+        path.write_bytes(data)
+        try:
+            hsurf.read(path)
+        except PointCloudFileError as exc:
+            errors += 1
+            assert str(exc).startswith(f"{path}: "), str(exc)
+    assert errors >= 3  # at least the garbage and the cut at 2 %, mid-record or mid-header
+
+
+def test_a_reader_message_without_the_path_gets_it(tmp_path, monkeypatch):
+    import dataclasses
+
+    from hsurf.io import formats
+
+    def reader(path):
+        raise PointCloudFileError("the header is odd")
+
+    fake = dataclasses.replace(formats.format_for(Path("a.xyz")), reader=reader)
+    monkeypatch.setattr(io, "format_for", lambda path, **_: fake)
+    (tmp_path / "a.xyz").write_text("1 2 3\n")
+    with pytest.raises(PointCloudFileError) as caught:
+        hsurf.read(tmp_path / "a.xyz")
+    assert str(caught.value) == f"{tmp_path / 'a.xyz'}: the header is odd"
 
 
 def test_bad_ply_files(tmp_path):

@@ -72,8 +72,10 @@ def read(
         options = {"columns": columns} if columns is not None and "columns" in fmt.read_options \
             else {}
         points, attributes = fmt.reader(path, **options)  # type: ignore[misc]
-    except (PointCloudFileError, InputError):
-        raise
+    except (PointCloudFileError, InputError) as exc:
+        if str(path) in str(exc):
+            raise
+        raise type(exc)(f"{path}: {exc}") from exc  # every message names its file
     except MemoryError as exc:
         raise PointCloudFileError(
             f"{path}: not enough memory to read it as {fmt.name} (does its header declare "
