@@ -74,6 +74,24 @@ def test_viewpoint_defaults_to_the_origin_and_keeps_nan_rows():
     assert np.isnan(out[2]).all()
 
 
+def test_one_viewpoint_per_point():
+    """(N, 3) viewpoints: each normal faces its own sensor (two scanners on either side of a
+    sphere see the outside from both, where one viewpoint would turn half of them inward)."""
+    pts, truth = noisy_sphere(3000, seed=4)
+    seen = np.abs(pts[:, 0]) > 0.25  # a scanner at x = +-5 sees the points with |x| > 0.2
+    pts, truth = pts[seen][:2000], truth[seen][:2000]
+    scanners = np.where(pts[:, :1] > 0, [[5.0, 0, 0]], [[-5.0, 0, 0]])
+    out = orient_normals(pts, random_flips(truth), viewpoint=scanners)
+    assert np.all(np.einsum("ij,ij->i", out, truth) > 0)  # outward everywhere
+    single = orient_normals(pts, random_flips(truth), viewpoint=(5.0, 0, 0))
+    assert np.mean(np.einsum("ij,ij->i", single, truth) > 0) < 0.8
+    with pytest.raises(hsurf.InputError, match=r"must have shape \(2000, 3\), got \(1999, 3\)"):
+        orient_normals(pts, truth, viewpoint=scanners[1:])
+    scanners[7] = np.nan
+    with pytest.raises(hsurf.InputError, match="viewpoints of 1 points are NaN .* row 7"):
+        orient_normals(pts, truth, viewpoint=scanners)
+
+
 def test_bad_arguments_are_input_errors():
     pts, normals = noisy_sphere(100)
     for bad in ((np.nan, 0, 0), (0, 0, np.inf)):  # NaN would flip nothing, silently

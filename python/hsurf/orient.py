@@ -40,7 +40,9 @@ def orient_normals(
             ``dot(n_i, viewpoint - p_i) >= 0``. ``"mst"``: signs propagate over the minimum
             spanning tree of the symmetric kNN graph (k neighbours per point, edge weight
             ``1 - |n_i . n_j|``), each tree edge making ``n_i . n_j >= 0``; see Notes.
-        viewpoint: (3,) position in the points' units for ``"viewpoint"`` (default: the origin).
+        viewpoint: for ``"viewpoint"``, the sensor position in the points' units: (3,) for
+            all points (default: the origin), or (N, 3), one per point (e.g. each point's own
+            scanner in a file of several scans: an E57 file's ``_scan_origins[scan]``).
         k: neighbours per point for ``"mst"`` (the point itself not counted).
         threads: threads for the kNN search (default: all CPUs).
     Returns:
@@ -62,7 +64,7 @@ def orient_normals(
     if nrm.shape != pts.shape:
         raise InputError(f"normals must have shape {pts.shape}, got {nrm.shape}")
     if method == "viewpoint":
-        _orient_towards(pts, nrm, as_viewpoint(viewpoint))
+        _orient_towards(pts, nrm, _viewpoints(viewpoint, len(pts)))
         return nrm
     if method == "mst":
         if viewpoint is not None:
@@ -74,11 +76,27 @@ def orient_normals(
     raise InputError(f"method must be 'viewpoint' or 'mst', not {method!r}")
 
 
+def _viewpoints(viewpoint: object, n: int) -> np.ndarray:
+    """(3,) or (n, 3) finite float64 sensor positions; InputError otherwise."""
+    if viewpoint is None or np.ndim(viewpoint) != 2:  # type: ignore[arg-type]
+        return as_viewpoint(viewpoint)
+    positions = np.asarray(viewpoint, dtype=np.float64)
+    if positions.shape != (n, 3):
+        raise InputError(f"per-point viewpoints must have shape ({n}, 3), got {positions.shape}")
+    bad = ~np.isfinite(positions).all(axis=1)
+    if bad.any():
+        raise InputError(f"viewpoints of {int(bad.sum())} points are NaN or infinite (first: "
+                         f"row {int(np.flatnonzero(bad)[0])})")
+    return positions
+
+
 def _orient_towards(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray) -> None:
-    """In place: flips rows of (N, 3) float32 `normals` whose dot with (viewpoint - p) is < 0."""
+    """In place: flips rows of (N, 3) float32 `normals` whose dot with (viewpoint - p) is < 0;
+    `viewpoint` is (3,) or (N, 3)."""
     step = 1 << 20  # bounds the float64 temporaries
     for start in range(0, len(points), step):
-        to_view = viewpoint - points[start:start + step]
+        here = viewpoint[start:start + step] if viewpoint.ndim == 2 else viewpoint
+        to_view = here - points[start:start + step]
         block = normals[start:start + step]
         block[np.einsum("ij,ij->i", block, to_view) < 0] *= -1
 

@@ -68,10 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="orient the normals: towards a viewpoint, or consistently over a "
                              "minimum spanning tree (Hoppe 1992). Default: 'viewpoint' when "
                              "--viewpoint is given or the input is a LiDAR .bin scan (4 or 5 "
-                             "columns; the sensor is at the origin), else 'none'")
+                             "columns; the sensor is at the origin) or an E57 file (each "
+                             "point towards its own scanner), else 'none'")
     parser.add_argument("--viewpoint", type=_viewpoint, default=None, metavar="X,Y,Z",
                         help="sensor position for --orient viewpoint (default: the origin for "
-                             ".bin scans, the VIEWPOINT of a .pcd file); write "
+                             ".bin scans, the VIEWPOINT of a .pcd file, each scan's position "
+                             "in an E57 file); write "
                              "--viewpoint=-1,2,3 when X is negative")
     parser.add_argument("--bin-columns", type=positive_int, default=4, metavar="N",
                         help="float32 values per point of a .bin input: 4 = KITTI/Velodyne "
@@ -136,11 +138,14 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
     from ..errors import InputError
 
     lidar_bin = args.input.suffix.lower() == ".bin" and args.bin_columns in (4, 5)
+    scans = args.input.suffix.lower() == ".e57"  # each point's scanner is known
     method = args.orient
     if method is None:
-        method = "viewpoint" if args.viewpoint is not None or lidar_bin else "none"
+        method = "viewpoint" if args.viewpoint is not None or lidar_bin or scans else "none"
     viewpoint = args.viewpoint
     _check_viewpoint_used(method, viewpoint)
+    if method == "viewpoint" and viewpoint is None and "_scan_origins" in attributes:
+        return method, np.asarray(attributes["_scan_origins"])[attributes["scan"]]
     if method == "viewpoint" and viewpoint is None:
         viewpoint = attributes.get("_viewpoint")
         if viewpoint is None:
@@ -221,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
         estimated = engine.estimate(usable, progress=progress)
     seconds = time.perf_counter() - start
     if method != "none":
+        if viewpoint is not None and viewpoint.ndim == 2 and not finite.all():
+            viewpoint = viewpoint[finite]  # one sensor position per point
         estimated = _orient(usable, estimated, method, viewpoint)
     normals = estimated
     if not finite.all():
@@ -362,6 +369,8 @@ def _orient(points: np.ndarray, normals: np.ndarray, method: str,
         return np.asarray(orient_normals(points, normals, method=method, viewpoint=viewpoint),
                           dtype=np.float32)
     out = normals.copy()
+    if viewpoint is not None and viewpoint.ndim == 2:
+        viewpoint = viewpoint[valid]
     out[valid] = orient_normals(points[valid], normals[valid], method=method,
                                 viewpoint=viewpoint)
     return out

@@ -2,9 +2,9 @@
 
 Formats: ``.xyz``/``.txt``/``.pts``/``.csv`` (text tables), ``.ply`` (plyfile), ``.las``/``.laz``
 (laspy + lazrs), ``.pcd`` (ascii, binary, binary_compressed), ``.npy``, ``.bin`` (raw float32
-LiDAR scans: KITTI/Velodyne x y z intensity by default). The attribute conventions are in
-:mod:`hsurf.io._common`; each format's module documents what it reads and writes, and
-:mod:`hsurf.io.colours` how colours change convention from one format to another.
+LiDAR scans: KITTI/Velodyne x y z intensity by default), ``.e57`` (pye57, optional). The
+attribute conventions are in :mod:`hsurf.io._common`; each format's module documents what it
+reads and writes, and :mod:`hsurf.io.colours` how colours change convention between formats.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
-from . import colours, las
+from . import colours, e57, las
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
 from .atomic import atomic_output, check_destination
 from .formats import FORMATS, Format, format_for
@@ -101,6 +101,8 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
             ".ply, .las/.laz, .pcd, .xyz or .npy"
         )
     las.check_laz_backend(path)
+    if fmt.name == "E57":
+        e57.check_backend()
     return fmt
 
 
@@ -157,6 +159,8 @@ def write(
         else:
             raise InputError(f"attributes['normals'] must have shape {points.shape}")
     attributes = colours.for_format(fmt.name, attributes)
+    if fmt.name == "E57":
+        e57.check_backend()
     with atomic_output(path) as tmp:
         try:
             fmt.writer(tmp, points, normals, attributes, **options)  # type: ignore[misc]

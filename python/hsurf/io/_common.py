@@ -9,7 +9,9 @@ Attribute conventions (every reader and writer follows them):
   file's own field names (``intensity``, ``red``, ``classification``, ``curvature``, ...).
 - Names with a leading underscore are reserved metadata, not per-point arrays: ``"_las"`` (a
   :class:`hsurf.io.las.LasSource`), ``"_viewpoint"`` ((3,) float64 sensor position stated by
-  the file), ``"_pcd_viewpoint"`` and ``"_pcd_size"`` (PCD header values).
+  the file), ``"_scan_origins"`` ((S, 3) float64 scanner positions of an E57 file of several
+  scans, indexed by its per-point ``"scan"``), ``"_pcd_viewpoint"`` and ``"_pcd_size"`` (PCD
+  header values).
 """
 
 from __future__ import annotations

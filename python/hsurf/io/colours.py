@@ -12,11 +12,11 @@ is lost:
 
 - to LAS: 8-bit channels become 16-bit (x 257: 0 -> 0, 255 -> 65535); a packed colour is
   unpacked first (its alpha, which LAS has no dimension for, is kept as ``alpha``);
-- to PLY: a packed colour becomes uint8 ``red``, ``green``, ``blue`` (and ``alpha``);
+- to PLY and E57: a packed colour becomes uint8 ``red``, ``green``, ``blue`` (and ``alpha``);
 - to PCD: 8-bit channels are packed into float32 ``rgb`` (``rgba`` with alpha), as PCL writes;
-- to PLY and PCD, 16-bit channels that are all multiples of 257 (an 8-bit colour stored in
-  LAS) count as 8-bit. Other 16-bit colours stay 16-bit: uint16 PLY properties, and separate
-  PCD fields rather than a packed colour (which holds 8 bits per channel).
+- to PLY, E57 and PCD, 16-bit channels that are all multiples of 257 (an 8-bit colour stored in
+  LAS) count as 8-bit. Other 16-bit colours stay 16-bit: uint16 PLY properties, E57 colour
+  limits of 0..65535, and separate PCD fields rather than a packed colour (8 bits a channel).
 
 Floating-point channels are left alone (whether 1.0 or 255 means full intensity is not
 knowable), as is a file that carries both a packed and separate colours, and a LAS output
@@ -130,7 +130,7 @@ def _to_pcd(attributes: Attributes) -> Attributes:
     return _replace(attributes, names, {"rgb": bits.view(np.float32)})
 
 
-_CONVERTERS = {"LAS": _to_las, "PLY": _to_ply, "PCD": _to_pcd}
+_CONVERTERS = {"LAS": _to_las, "PLY": _to_ply, "E57": _to_ply, "PCD": _to_pcd}
 
 
 def for_format(format_name: str, attributes: Attributes) -> Attributes:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import PointCloudFileError
-from . import las, numpy_files, pcd, ply, text, velodyne
+from . import e57, las, numpy_files, pcd, ply, text, velodyne
 
 Reader = Callable[..., tuple]
 Writer = Callable[..., None]
@@ -32,6 +32,7 @@ FORMATS = (
     Format("LAS", (".las", ".laz"), las.read_las, las.write_las, write_options=("compress",)),
     Format("PCD", (".pcd",), pcd.read_pcd, pcd.write_pcd, write_options=("encoding",)),
     Format("NumPy", (".npy",), numpy_files.read_npy, numpy_files.write_npy),
+    Format("E57", (".e57",), e57.read_e57, e57.write_e57),
     Format("raw float32 scan", (".bin",), velodyne.read_bin, velodyne.write_bin,
            stores_normals=False, read_options=("columns",)),
 )

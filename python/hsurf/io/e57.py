@@ -1,0 +1,389 @@
+"""E57 (ASTM E2807) files of terrestrial and indoor laser scans, through ``pye57``'s bindings
+of libE57Format (optional: ``pip install 'hsurf[e57]'``).
+
+Reading: every 3D scan of the file (``data3D``), in file order, in the file's coordinates:
+each scan's pose (rotation quaternion and translation) is applied, and spherical coordinates
+(range, azimuth, elevation) are converted first. Points flagged invalid
+(``cartesianInvalidState`` or ``sphericalInvalidState`` not 0: no range, or none at all) are
+left out. Every other numeric field becomes an attribute: ``colorRed``/``colorGreen``/
+``colorBlue`` as ``red``/``green``/``blue`` (uint8 when their limits fit 8 bits, as
+:mod:`hsurf.io.colours` expects), the E57 normals extension's ``nor:normalX/Y/Z`` as
+``"normals"``, the others under their E57 names (``intensity``, ``rowIndex``, ``timeStamp``,
+...; an extension's ``prefix:name`` as ``prefix_name``), in the smallest dtype that holds the
+field's declared range. A field missing from some of the scans is left out. The sensor
+positions: ``"_viewpoint"`` (3,) for a file of one scan (its pose's translation); with several
+scans, ``"scan"`` (per-point index of the scan, in file order) and ``"_scan_origins"`` (S, 3)
+float64, so that ``_scan_origins[scan]`` is each point's own sensor position.
+
+Writing: one scan per sensor, coordinates as 64-bit floats in the scan's frame (the sensor
+at its origin; the pose is a translation to ``_scan_origins[s]`` or ``"_viewpoint"``, else
+none), normals as float32 ``nor:normalX/Y/Z``, and the standard per-point fields among the
+attributes (``intensity``, colours, row / column / return indices, ``timeStamp`` and the
+invalid flags). E57 has no place for other attributes without an extension, so they are not
+written.
+"""
+
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, MissingDependencyError, PointCloudFileError
+from ._common import NORMALS, VIEWPOINT, Attributes, normals_to_write, point_attributes
+
+NORMALS_URI = "http://www.libe57.org/E57_NOR_surface_normals.txt"
+SCAN = "scan"
+SCAN_ORIGINS = "_scan_origins"
+_CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
+_SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
+_NORMAL_FIELDS = ("nor:normalX", "nor:normalY", "nor:normalZ")
+_INVALID = ("cartesianInvalidState", "sphericalInvalidState")
+_RENAMED = {"colorRed": "red", "colorGreen": "green", "colorBlue": "blue"}
+#: Standard per-point fields a writer stores when the attributes have them (E57 names).
+_STANDARD = ("intensity", "colorRed", "colorGreen", "colorBlue", "rowIndex", "columnIndex",
+             "returnIndex", "returnCount", "timeStamp", "isIntensityInvalid", "isColorInvalid",
+             "isTimeStampInvalid")
+_CHUNK = 1 << 20  # records per read or write call
+#: pye57's buffers take the integer formats b B h H l L q, where l and L mean 32 bits (as on
+#: Windows) though NumPy's int64 is l on Linux: wider integers go through long long (q).
+_INTEGER = np.longlong
+
+
+def _libe57() -> Any:
+    """pye57's libE57Format module, or MissingDependencyError."""
+    try:
+        from pye57 import libe57
+    except ImportError as exc:  # also a missing system library of the wheel
+        raise MissingDependencyError(
+            f"E57 files need pye57 ({exc}): pip install 'hsurf[e57]' (or pip install pye57)"
+        ) from exc
+    return libe57
+
+
+def check_backend() -> None:
+    """MissingDependencyError, before any work, when pye57 is not installed."""
+    _libe57()
+
+
+def _message(exc: Exception) -> str:
+    """The first line of a libE57Format error (the rest is its debugging context)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _typed(libe57: Any, node: Any) -> Any:
+    kinds = {libe57.NodeType.E57_FLOAT: libe57.FloatNode,
+             libe57.NodeType.E57_INTEGER: libe57.IntegerNode,
+             libe57.NodeType.E57_SCALED_INTEGER: libe57.ScaledIntegerNode}
+    kind = kinds.get(node.type())
+    return None if kind is None else kind(node)
+
+
+def _field_dtype(libe57: Any, node: Any) -> np.dtype:
+    """The dtype a prototype field is read into: float32 / float64 as the file stores floats,
+    float64 for scaled integers, the smallest integer type that holds an integer's range."""
+    if isinstance(node, libe57.FloatNode):
+        single = node.precision() == libe57.FloatPrecision.E57_SINGLE
+        return np.dtype(np.float32 if single else np.float64)
+    if isinstance(node, libe57.ScaledIntegerNode):
+        return np.dtype(np.float64)
+    low, high = int(node.minimum()), int(node.maximum())
+    for kind in (np.uint8, np.uint16) if low >= 0 else (np.int8, np.int16):
+        info = np.iinfo(kind)
+        if info.min <= low and high <= info.max:
+            return np.dtype(kind)
+    return np.dtype(np.longlong)  # see _INTEGER
+
+
+def _rotation(scan: Any) -> np.ndarray:
+    """The (3, 3) rotation of a scan's pose (identity when it has none)."""
+    if not (scan.isDefined("pose") and scan.isDefined("pose/rotation")):
+        return np.eye(3)
+    rotation = scan["pose"]["rotation"]
+    w, x, y, z = (float(rotation[name].value()) for name in ("w", "x", "y", "z"))
+    norm = np.sqrt(w * w + x * x + y * y + z * z)
+    if not np.isfinite(norm) or norm == 0:
+        raise ValueError(f"the pose's rotation quaternion ({w}, {x}, {y}, {z}) is not a rotation")
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _translation(scan: Any) -> np.ndarray:
+    if not (scan.isDefined("pose") and scan.isDefined("pose/translation")):
+        return np.zeros(3)
+    translation = scan["pose"]["translation"]
+    return np.array([float(translation[name].value()) for name in ("x", "y", "z")])
+
+
+def _read_fields(libe57: Any, image: Any, scan: Any) -> dict[str, np.ndarray]:
+    """Every numeric prototype field of one scan, as full-length arrays."""
+    points = scan["points"]
+    prototype = libe57.StructureNode(points.prototype())
+    count = int(points.childCount())
+    fields: dict[str, np.ndarray] = {}
+    for i in range(prototype.childCount()):
+        node = _typed(libe57, prototype.get(i))
+        if node is not None:
+            name = prototype.get(i).elementName()
+            dtype = np.float64 if name in _CARTESIAN + _SPHERICAL else _field_dtype(libe57, node)
+            fields[name] = np.empty(count, dtype)
+    if not fields or count == 0:
+        return fields
+    capacity = min(count, _CHUNK)
+    chunks = {name: np.empty(capacity, array.dtype) for name, array in fields.items()}
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, chunk in chunks.items():
+        buffers.append(libe57.SourceDestBuffer(image, name, chunk, capacity, True, True))
+    reader = points.reader(buffers)
+    try:
+        done = 0
+        while done < count:
+            got = int(reader.read())
+            if got == 0:
+                raise ValueError(f"a scan's data ends after {done} of its {count} points")
+            got = min(got, count - done)
+            for name, chunk in chunks.items():
+                fields[name][done:done + got] = chunk[:got]
+            done += got
+    finally:
+        reader.close()
+    return fields
+
+
+def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """One scan's valid points (N, 3) float64 in file coordinates, and its other fields."""
+    fields = _read_fields(libe57, image, scan)
+    if all(name in fields for name in _CARTESIAN):
+        local = np.column_stack([fields[name] for name in _CARTESIAN])
+    elif all(name in fields for name in _SPHERICAL):
+        r, azimuth, elevation = (fields[name] for name in _SPHERICAL)
+        flat = r * np.cos(elevation)
+        local = np.column_stack([flat * np.cos(azimuth), flat * np.sin(azimuth),
+                                 r * np.sin(elevation)])
+    else:
+        raise ValueError(f"a scan has neither cartesian nor spherical coordinates (fields: "
+                         f"{', '.join(fields) or 'none'})")
+    valid = np.ones(len(local), dtype=bool)
+    for name in _INVALID:
+        if name in fields:
+            valid &= fields[name] == 0
+    for name in _CARTESIAN + _SPHERICAL + _INVALID:
+        fields.pop(name, None)
+    points = local[valid] @ _rotation(scan).T + _translation(scan)
+    return points, {name: array[valid] for name, array in fields.items()}
+
+
+def _attribute_name(field: str) -> str:
+    return _RENAMED.get(field, field.replace(":", "_"))
+
+
+def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
+    """Points (N, 3) float64 and attributes of every scan, as the module docstring says."""
+    libe57 = _libe57()
+    try:
+        image = libe57.ImageFile(str(path), "r")
+    except libe57.E57Exception as exc:
+        raise PointCloudFileError(f"{path}: not a readable E57 file: {_message(exc)}") from None
+    try:
+        root = image.root()
+        if not root.isDefined("data3D") or root["data3D"].childCount() == 0:
+            raise PointCloudFileError(f"{path}: the E57 file holds no 3D scans (data3D)")
+        data3d = root["data3D"]
+        scans = [_scan_cloud(libe57, image, data3d[i]) for i in range(data3d.childCount())]
+        origins = np.array([_translation(data3d[i]) for i in range(data3d.childCount())])
+    except libe57.E57Exception as exc:
+        raise PointCloudFileError(f"{path}: cannot read as E57: {_message(exc)}") from None
+    finally:
+        image.close()
+    points = np.concatenate([cloud for cloud, _ in scans])
+    common = [name for name in scans[0][1] if all(name in fields for _, fields in scans)]
+    attributes: Attributes = {}
+    for name in common:
+        attributes[_attribute_name(name)] = np.concatenate([fields[name] for _, fields in scans])
+    if all(_attribute_name(name) in attributes for name in _NORMAL_FIELDS):
+        attributes[NORMALS] = np.column_stack(
+            [attributes.pop(_attribute_name(name)) for name in _NORMAL_FIELDS]
+        ).astype(np.float32)
+    if len(scans) == 1:
+        attributes[VIEWPOINT] = origins[0]
+    else:
+        kind = np.uint16 if len(scans) <= np.iinfo(np.uint16).max else np.uint32
+        attributes[SCAN] = np.repeat(np.arange(len(scans), dtype=kind),
+                                     [len(cloud) for cloud, _ in scans])
+        attributes[SCAN_ORIGINS] = origins
+    return points, attributes
+
+
+def _groups(n: int, attributes: Attributes) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(row indices, sensor position) of each scan to write."""
+    origins = attributes.get(SCAN_ORIGINS)
+    scan = attributes.get(SCAN)
+    if origins is not None and scan is not None:
+        origins = np.asarray(origins, dtype=np.float64)
+        scan = np.asarray(scan)
+        if (origins.ndim != 2 or origins.shape[1] != 3 or scan.shape != (n,)
+                or scan.dtype.kind not in "iu"
+                or (n and (scan.min() < 0 or scan.max() >= len(origins)))):
+            raise InputError(f"attributes {SCAN!r} ({n} indices) and {SCAN_ORIGINS!r} "
+                             f"((S, 3) positions) must agree, got shapes {scan.shape} and "
+                             f"{origins.shape}")
+        order = np.argsort(scan, kind="stable")
+        bounds = np.searchsorted(scan[order], np.arange(len(origins) + 1))
+        return [(order[bounds[s]:bounds[s + 1]], origins[s]) for s in range(len(origins))
+                if bounds[s + 1] > bounds[s] or n == 0]
+    viewpoint = attributes.get(VIEWPOINT)
+    origin = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+    if origin.shape != (3,) or not np.isfinite(origin).all():
+        origin = np.zeros(3)
+    return [(np.arange(n), origin)]
+
+
+def _float_node(libe57: Any, image: Any, values: np.ndarray, single: bool) -> Any:
+    finite = values[np.isfinite(values)]
+    low, high = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
+    precision = libe57.FloatPrecision.E57_SINGLE if single else libe57.FloatPrecision.E57_DOUBLE
+    if single:
+        low, high = float(np.float32(low)), float(np.float32(high))
+    return libe57.FloatNode(image, low, precision, low, high)
+
+
+def _prototype_field(libe57: Any, image: Any, values: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The prototype node of a per-point field and the array to write it from."""
+    if values.dtype.kind in "biu":
+        values = values.astype(_INTEGER)
+        low, high = (int(values.min()), int(values.max())) if values.size else (0, 0)
+        return libe57.IntegerNode(image, low, low, high), values
+    single = values.dtype.itemsize <= 4
+    values = values.astype(np.float32 if single else np.float64)
+    return _float_node(libe57, image, values, single), values
+
+
+def _root(libe57: Any, image: Any) -> None:
+    """The elements ASTM E2807 requires of the root, and the normals extension."""
+    image.extensionsAdd("", libe57.E57_V1_0_URI)
+    image.extensionsAdd("nor", NORMALS_URI)
+    root = image.root()
+    for name, text in (("formatName", "ASTM E57 3D Imaging Data File"),
+                       ("guid", f"{{{uuid.uuid4()}}}"),
+                       ("e57LibraryVersion", libe57.E57_LIBRARY_ID)):
+        root.set(name, libe57.StringNode(image, text))
+    root.set("versionMajor", libe57.IntegerNode(image, libe57.E57_FORMAT_MAJOR))
+    root.set("versionMinor", libe57.IntegerNode(image, libe57.E57_FORMAT_MINOR))
+    root.set("data3D", libe57.VectorNode(image, True))
+    root.set("images2D", libe57.VectorNode(image, True))
+
+
+def _limits(libe57: Any, image: Any, names: tuple[str, ...], nodes: list[Any]) -> Any:
+    """A ``*Limits`` structure from the prototype nodes' declared ranges."""
+    limits = libe57.StructureNode(image)
+    for name, node in zip(names, nodes, strict=True):
+        kind = libe57.IntegerNode if isinstance(node, libe57.IntegerNode) else libe57.FloatNode
+        limits.set(f"{name}Minimum", kind(image, node.minimum()))
+        limits.set(f"{name}Maximum", kind(image, node.maximum()))
+    return limits
+
+
+def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: np.ndarray,
+                columns: dict[str, np.ndarray]) -> None:
+    scan = libe57.StructureNode(image)
+    image.root()["data3D"].append(scan)
+    scan.set("guid", libe57.StringNode(image, f"{{{uuid.uuid4()}}}"))
+    scan.set("name", libe57.StringNode(image, f"scan {index}"))
+    scan.set("description", libe57.StringNode(image, "written by hsurf"))
+    prototype = libe57.StructureNode(image)
+    arrays: dict[str, np.ndarray] = {}
+    nodes: dict[str, Any] = {}
+    for axis, name in enumerate(_CARTESIAN):
+        arrays[name] = np.ascontiguousarray(local[:, axis])
+        nodes[name] = _float_node(libe57, image, arrays[name], single=False)
+    for name, values in columns.items():
+        nodes[name], arrays[name] = _prototype_field(libe57, image, values)
+    for name, node in nodes.items():
+        prototype.set(name, node)
+    bounds = libe57.StructureNode(image)
+    for axis, name in zip("xyz", _CARTESIAN, strict=True):
+        bounds.set(f"{axis}Minimum", libe57.FloatNode(image, nodes[name].minimum()))
+        bounds.set(f"{axis}Maximum", libe57.FloatNode(image, nodes[name].maximum()))
+    scan.set("cartesianBounds", bounds)
+    if "intensity" in nodes:
+        scan.set("intensityLimits", _limits(libe57, image, ("intensity",), [nodes["intensity"]]))
+    colours = ("colorRed", "colorGreen", "colorBlue")
+    if all(name in nodes for name in colours):
+        scan.set("colorLimits", _limits(libe57, image, colours, [nodes[c] for c in colours]))
+    pose = libe57.StructureNode(image)
+    rotation = libe57.StructureNode(image)
+    for name, value in zip("wxyz", (1.0, 0.0, 0.0, 0.0), strict=True):
+        rotation.set(name, libe57.FloatNode(image, value))
+    translation = libe57.StructureNode(image)
+    for name, value in zip("xyz", origin, strict=True):
+        translation.set(name, libe57.FloatNode(image, float(value)))
+    pose.set("rotation", rotation)
+    pose.set("translation", translation)
+    scan.set("pose", pose)
+    points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
+    scan.set("points", points)
+    count = len(local)
+    if count == 0:
+        return
+    capacity = min(count, _CHUNK)
+    chunks = {name: np.empty(capacity, array.dtype) for name, array in arrays.items()}
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, chunk in chunks.items():
+        buffers.append(libe57.SourceDestBuffer(image, name, chunk, capacity, True, True))
+    writer = points.writer(buffers)
+    try:
+        for start in range(0, count, capacity):
+            stop = min(start + capacity, count)
+            for name, chunk in chunks.items():
+                chunk[:stop - start] = arrays[name][start:stop]
+            writer.write(stop - start)
+    finally:
+        writer.close()
+
+
+def _columns(n: int, normals: np.ndarray | None, attributes: Attributes) -> dict[str, np.ndarray]:
+    """The per-point fields to write, under their E57 names."""
+    names = {_attribute_name(field): field for field in _STANDARD}
+    columns: dict[str, np.ndarray] = {}
+    for name, array in point_attributes(attributes, n):
+        if name in names and array.ndim == 1:
+            columns[names[name]] = array
+    if normals is not None:
+        for axis, name in enumerate(_NORMAL_FIELDS):
+            columns[name] = np.ascontiguousarray(normals[:, axis])
+    return columns
+
+
+def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
+              attributes: Attributes) -> None:
+    """E57 as the module docstring says: one scan per sensor position, 64-bit coordinates."""
+    libe57 = _libe57()
+    n = len(points)
+    if not np.isfinite(points).all():
+        raise InputError("E57 cannot store NaN or infinite coordinates")
+    normals = normals_to_write(normals, attributes)
+    columns = _columns(n, normals, attributes)
+    groups = _groups(n, attributes)
+    try:
+        image = libe57.ImageFile(str(path), "w")
+    except libe57.E57Exception as exc:
+        raise OSError(_message(exc)) from None
+    try:
+        _root(libe57, image)
+        for index, (rows, origin) in enumerate(groups):
+            local = np.asarray(points[rows], dtype=np.float64) - origin
+            _write_scan(libe57, image, index, local, origin,
+                        {name: values[rows] for name, values in columns.items()})
+    except BaseException as exc:
+        image.cancel()  # closes and deletes the unfinished file
+        if isinstance(exc, libe57.E57Exception):
+            raise ValueError(_message(exc)) from None
+        raise
+    image.close()

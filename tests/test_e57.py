@@ -1,0 +1,252 @@
+"""E57 files: scans in file coordinates (poses, spherical scans, invalid points), the normals
+extension, round trips, orientation towards each point's own scanner, damaged files."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import hsurf
+from hsurf import cli
+from hsurf.errors import InputError, MissingDependencyError, PointCloudFileError
+
+from conftest import noisy_sphere
+
+pye57 = pytest.importorskip("pye57", reason="E57 support needs pye57 (pip install 'hsurf[e57]')")
+Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
+libe57 = pye57.libe57
+
+
+def _fields(n: int, seed: int, invalid: int = 0) -> dict[str, np.ndarray]:
+    gen = np.random.default_rng(seed)
+    fields = {axis: gen.normal(size=n) * 3 for axis in ("cartesianX", "cartesianY",
+                                                         "cartesianZ")}
+    fields["intensity"] = gen.random(n).astype(np.float32)
+    for colour in ("colorRed", "colorGreen", "colorBlue"):
+        fields[colour] = gen.integers(0, 256, n).astype(np.uint8)
+    state = np.zeros(n, np.int8)
+    state[n - invalid:] = 2
+    fields["cartesianInvalidState"] = state
+    return fields
+
+
+def _local(fields: dict[str, np.ndarray]) -> np.ndarray:
+    """pye57 stores cartesian coordinates as float32: the values the file holds."""
+    xyz = np.column_stack([fields[a] for a in ("cartesianX", "cartesianY", "cartesianZ")])
+    return xyz.astype(np.float32).astype(np.float64)
+
+
+def _spherical_file(path, rae: np.ndarray, translation) -> None:
+    """One spherical scan (range, azimuth, elevation as doubles), written with libE57 itself."""
+    image = libe57.ImageFile(str(path), "w")
+    image.extensionsAdd("", libe57.E57_V1_0_URI)
+    root = image.root()
+    root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
+    root.set("guid", libe57.StringNode(image, "{spherical-test}"))
+    root.set("versionMajor", libe57.IntegerNode(image, 1))
+    root.set("versionMinor", libe57.IntegerNode(image, 0))
+    root.set("data3D", libe57.VectorNode(image, True))
+    scan = libe57.StructureNode(image)
+    root["data3D"].append(scan)
+    scan.set("guid", libe57.StringNode(image, "{scan}"))
+    pose = libe57.StructureNode(image)
+    scan.set("pose", pose)
+    offset = libe57.StructureNode(image)
+    for name, value in zip("xyz", translation, strict=True):
+        offset.set(name, libe57.FloatNode(image, float(value)))
+    pose.set("translation", offset)  # a pose with no rotation: identity
+    prototype = libe57.StructureNode(image)
+    names = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
+    for name in names:
+        prototype.set(name, libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE))
+    prototype.set("sphericalInvalidState", libe57.IntegerNode(image, 0, 0, 2))
+    points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
+    scan.set("points", points)
+    columns = [np.ascontiguousarray(rae[:, i]) for i in range(3)]
+    columns.append(np.where(np.arange(len(rae)) % 10 == 9, 1, 0).astype(np.int8))
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, column in zip((*names, "sphericalInvalidState"), columns, strict=True):
+        buffers.append(libe57.SourceDestBuffer(image, name, column, len(rae), True, True))
+    writer = points.writer(buffers)
+    writer.write(len(rae))
+    writer.close()
+    image.close()
+
+
+def test_scans_with_poses_and_invalid_points(tmp_path):
+    """Two scans of another writer (pye57): rotation and translation applied (against scipy's
+    quaternion rotation), invalid points left out, a field missing from one scan dropped."""
+    first, second = _fields(120, seed=1, invalid=4), _fields(80, seed=2)
+    del second["intensity"]
+    quaternion = np.array([np.cos(0.4), 0.3, -0.2, np.sin(0.4)])
+    quaternion /= np.linalg.norm(quaternion)
+    writer = pye57.E57(str(tmp_path / "two.e57"), mode="w")
+    writer.write_scan_raw(first, rotation=quaternion, translation=np.array([1e5, 2e5, 30.0]))
+    writer.write_scan_raw(second, translation=np.array([-5.0, 0.0, 1.0]))
+    writer.close()
+    points, attributes = hsurf.read(tmp_path / "two.e57")
+    w, x, y, z = quaternion
+    turn = Rotation.from_quat([x, y, z, w]).as_matrix()
+    expected = np.concatenate([_local(first)[:116] @ turn.T + [1e5, 2e5, 30.0],
+                               _local(second) + [-5.0, 0.0, 1.0]])
+    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-9)
+    assert set(attributes) == {"red", "green", "blue", "scan", "_scan_origins"}
+    assert attributes["red"].dtype == np.uint8
+    np.testing.assert_array_equal(attributes["green"], np.concatenate(
+        [first["colorGreen"][:116], second["colorGreen"]]))
+    np.testing.assert_array_equal(np.bincount(attributes["scan"]), [116, 80])
+    np.testing.assert_array_equal(attributes["_scan_origins"], [[1e5, 2e5, 30], [-5, 0, 1]])
+
+
+def test_spherical_scan(tmp_path):
+    gen = np.random.default_rng(3)
+    rae = np.column_stack([gen.uniform(1, 40, 300), gen.uniform(-np.pi, np.pi, 300),
+                           gen.uniform(-1.2, 1.2, 300)])
+    _spherical_file(tmp_path / "sph.e57", rae, (10.0, -4.0, 2.0))
+    points, attributes = hsurf.read(tmp_path / "sph.e57")
+    r, azimuth, elevation = rae[np.arange(300) % 10 != 9].T  # every tenth point is invalid
+    expected = np.column_stack([r * np.cos(elevation) * np.cos(azimuth),
+                                r * np.cos(elevation) * np.sin(azimuth),
+                                r * np.sin(elevation)]) + [10.0, -4.0, 2.0]
+    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(attributes["_viewpoint"], [10, -4, 2])
+    assert np.allclose(np.linalg.norm(points - [10, -4, 2], axis=1), r)
+
+
+def test_round_trip_of_normals_and_fields(tmp_path):
+    """hsurf's own E57: 64-bit coordinates (survey offsets exact), float32 normals in the
+    normals extension (a NaN row kept), intensity and colours; pye57 reads it too."""
+    gen = np.random.default_rng(5)
+    points = gen.normal(size=(400, 3)) * 50 + [512345.25, 4.1e6, 88.0]
+    normals = gen.normal(size=(400, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals[9] = np.nan
+    attributes = {"intensity": gen.random(400).astype(np.float32),
+                  "red": gen.integers(0, 256, 400).astype(np.uint8),
+                  "green": gen.integers(0, 256, 400).astype(np.uint8),
+                  "blue": gen.integers(0, 256, 400).astype(np.uint8),
+                  "classification": np.ones(400, np.uint8)}  # no standard E57 field: dropped
+    hsurf.write(tmp_path / "w.e57", points, normals, attributes)
+    back, got = hsurf.read(tmp_path / "w.e57")
+    np.testing.assert_array_equal(back, points)
+    np.testing.assert_array_equal(got["normals"], normals)
+    assert set(got) == {"normals", "intensity", "red", "green", "blue", "_viewpoint"}
+    for name in ("intensity", "red", "green", "blue"):
+        assert got[name].dtype == attributes[name].dtype, name
+        np.testing.assert_array_equal(got[name], attributes[name], err_msg=name)
+    reader = pye57.E57(str(tmp_path / "w.e57"))
+    assert reader.get_header(0).point_fields[-3:] == ["nor:normalX", "nor:normalY",
+                                                      "nor:normalZ"]
+    raw = reader.read_scan(0, intensity=True, colors=True, ignore_missing_fields=True)
+    reader.close()
+    np.testing.assert_array_equal(raw["cartesianX"], points[:, 0])
+    np.testing.assert_array_equal(raw["colorBlue"], attributes["blue"])
+
+
+def test_several_scans_round_trip_with_their_sensors(tmp_path):
+    first, second = _fields(60, seed=6), _fields(90, seed=7)
+    writer = pye57.E57(str(tmp_path / "two.e57"), mode="w")
+    writer.write_scan_raw(first, translation=np.array([3.0, 4.0, 5.0]))
+    writer.write_scan_raw(second, translation=np.array([-1.0, 0.5, 2.0]))
+    writer.close()
+    points, attributes = hsurf.read(tmp_path / "two.e57")
+    hsurf.write(tmp_path / "again.e57", points, None, attributes)
+    back, again = hsurf.read(tmp_path / "again.e57")
+    np.testing.assert_allclose(back, points, rtol=0, atol=1e-12)  # local = file - origin
+    np.testing.assert_array_equal(again["scan"], attributes["scan"])
+    np.testing.assert_array_equal(again["_scan_origins"], attributes["_scan_origins"])
+    # Points of one scan need not be contiguous: each is written with its own scanner.
+    order = np.random.default_rng(0).permutation(len(points))
+    shuffled = {name: value[order] for name, value in attributes.items() if name[0] != "_"}
+    shuffled["_scan_origins"] = attributes["_scan_origins"]
+    hsurf.write(tmp_path / "mixed.e57", points[order], None, shuffled)
+    mixed, mixed_attributes = hsurf.read(tmp_path / "mixed.e57")
+    grouped = order[np.argsort(attributes["scan"][order], kind="stable")]  # scan by scan
+    np.testing.assert_allclose(mixed, points[grouped], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(mixed_attributes["red"], attributes["red"][grouped])
+    np.testing.assert_array_equal(mixed_attributes["scan"], attributes["scan"][grouped])
+    with pytest.raises(InputError, match="'scan' .* and '_scan_origins' .* must agree"):
+        hsurf.write(tmp_path / "bad.e57", points, None,
+                    {"scan": attributes["scan"] + 5, "_scan_origins": np.zeros((2, 3))})
+    assert not (tmp_path / "bad.e57").exists()
+
+
+def test_empty_cloud_and_nan_coordinates(tmp_path):
+    hsurf.write(tmp_path / "empty.e57", np.zeros((0, 3)), np.zeros((0, 3)))
+    points, attributes = hsurf.read(tmp_path / "empty.e57")
+    assert points.shape == (0, 3) and attributes["normals"].shape == (0, 3)
+    with pytest.raises(InputError, match="E57 cannot store NaN"):
+        hsurf.write(tmp_path / "nan.e57", np.full((3, 3), np.nan))
+    assert not list(tmp_path.glob("nan*")) and not list(tmp_path.glob(".nan*"))
+
+
+def test_cli_orients_each_point_towards_its_own_scanner(tmp_path, pca_model_bytes, capsys):
+    """Two scanners on either side of a sphere: by default every normal faces the scanner
+    that measured its point, so all face outward."""
+    pts, truth = noisy_sphere(6000, seed=8)
+    seen = np.abs(pts[:, 0]) > 0.3
+    pts, truth = pts[seen], truth[seen]
+    east = pts[:, 0] > 0
+    writer = pye57.E57(str(tmp_path / "two.e57"), mode="w")
+    for side, origin in ((east, [6.0, 0, 0]), (~east, [-6.0, 0, 0])):
+        local = pts[side] - origin
+        writer.write_scan_raw({"cartesianX": local[:, 0], "cartesianY": local[:, 1],
+                               "cartesianZ": local[:, 2]}, translation=np.array(origin))
+    writer.close()
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    assert cli.main(["normals", str(tmp_path / "two.e57"), "-o", str(tmp_path / "out.ply"),
+                     "--model", str(tmp_path / "m.onnx"), "--quiet"]) == 0
+    points, attributes = hsurf.read(tmp_path / "out.ply")
+    order = np.concatenate([np.flatnonzero(east), np.flatnonzero(~east)])
+    np.testing.assert_allclose(points, pts[order], atol=1e-5)  # float32 in pye57's file
+    facing = np.einsum("ij,ij->i", attributes["normals"], truth[order])
+    assert np.all(facing > 0.5)  # outward, both sides
+    assert np.array_equal(attributes["scan"], np.repeat([0, 1], [east.sum(), (~east).sum()]))
+
+
+def test_damaged_files_name_themselves(tmp_path):
+    points, normals = noisy_sphere(300)
+    hsurf.write(tmp_path / "good.e57", points, normals)
+    raw = (tmp_path / "good.e57").read_bytes()
+    cases = {"cut.e57": raw[: len(raw) // 2], "head.e57": raw[:100],
+             "garbage.e57": bytes(range(256)) * 20}
+    flipped = bytearray(raw)
+    flipped[len(raw) // 3] ^= 0xFF
+    cases["flipped.e57"] = bytes(flipped)
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(PointCloudFileError) as caught:
+            hsurf.read(tmp_path / name)
+        message = str(caught.value)
+        assert message.startswith(f"{tmp_path / name}: ") and "\n" not in message, message
+    images_only = tmp_path / "images.e57"
+    _no_scans(images_only)
+    with pytest.raises(PointCloudFileError, match="holds no 3D scans"):
+        hsurf.read(images_only)
+
+
+def _no_scans(path) -> None:
+    image = libe57.ImageFile(str(path), "w")
+    image.extensionsAdd("", libe57.E57_V1_0_URI)
+    root = image.root()
+    root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
+    root.set("guid", libe57.StringNode(image, "{no-scans}"))
+    root.set("versionMajor", libe57.IntegerNode(image, 1))
+    root.set("versionMinor", libe57.IntegerNode(image, 0))
+    image.close()
+
+
+def test_without_pye57_e57_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    hsurf.write(tmp_path / "a.e57", *noisy_sphere(50))
+    monkeypatch.setitem(sys.modules, "pye57", None)
+    for call in (lambda: hsurf.read(tmp_path / "a.e57"),
+                 lambda: hsurf.write(tmp_path / "b.e57", np.zeros((3, 3))),
+                 lambda: hsurf.io.check_output(tmp_path / "b.e57")):
+        with pytest.raises(MissingDependencyError, match=r"pip install 'hsurf\[e57\]'"):
+            call()
+    assert not (tmp_path / "b.e57").exists()
+    hsurf.write(tmp_path / "a.xyz", *noisy_sphere(50))
+    assert cli.main(["normals", str(tmp_path / "a.xyz"), "-o", str(tmp_path / "b.e57")]) == 2
+    assert "hsurf[e57]" in capsys.readouterr().err
