@@ -115,6 +115,58 @@ def test_spherical_scan(tmp_path):
     assert np.allclose(np.linalg.norm(points - [10, -4, 2], axis=1), r)
 
 
+def test_scaled_integer_coordinates_without_a_pose(tmp_path):
+    """As many scanners write them: coordinates as scaled integers (0.1 mm steps), integer
+    intensity and grid indices, no pose (the file's frame is the scanner's)."""
+    gen = np.random.default_rng(9)
+    n = 250
+    counts = gen.integers(-200_000, 200_000, (n, 3))  # x 0.1 mm: +-20 m
+    intensity = gen.integers(0, 2048, n)
+    row, column = np.divmod(np.arange(n), 25)
+    image = libe57.ImageFile(str(tmp_path / "scaled.e57"), "w")
+    image.extensionsAdd("", libe57.E57_V1_0_URI)
+    root = image.root()
+    root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
+    root.set("guid", libe57.StringNode(image, "{scaled}"))
+    root.set("versionMajor", libe57.IntegerNode(image, 1))
+    root.set("versionMinor", libe57.IntegerNode(image, 0))
+    root.set("data3D", libe57.VectorNode(image, True))
+    scan = libe57.StructureNode(image)
+    root["data3D"].append(scan)
+    scan.set("guid", libe57.StringNode(image, "{scan}"))
+    prototype = libe57.StructureNode(image)
+    for name in ("cartesianX", "cartesianY", "cartesianZ"):
+        prototype.set(name, libe57.ScaledIntegerNode(image, 0, -200_000, 200_000, 1e-4, 0.0))
+    prototype.set("intensity", libe57.IntegerNode(image, 0, 0, 2047))
+    prototype.set("rowIndex", libe57.IntegerNode(image, 0, 0, 9))
+    prototype.set("columnIndex", libe57.IntegerNode(image, 0, 0, 24))
+    points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
+    scan.set("points", points)
+    columns = {"cartesianX": counts[:, 0] * 1e-4, "cartesianY": counts[:, 1] * 1e-4,
+               "cartesianZ": counts[:, 2] * 1e-4, "intensity": intensity.astype(np.int16),
+               "rowIndex": row.astype(np.int16), "columnIndex": column.astype(np.int16)}
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, values in columns.items():
+        buffers.append(libe57.SourceDestBuffer(image, name, np.ascontiguousarray(values), n,
+                                               True, True))
+    writer = points.writer(buffers)
+    writer.write(n)
+    writer.close()
+    image.close()
+    got, attributes = hsurf.read(tmp_path / "scaled.e57")
+    np.testing.assert_allclose(got, counts * 1e-4, rtol=0, atol=1e-12)
+    assert attributes["intensity"].dtype == np.uint16  # 0..2047 declared
+    np.testing.assert_array_equal(attributes["intensity"], intensity)
+    assert attributes["rowIndex"].dtype == np.uint8
+    np.testing.assert_array_equal(attributes["rowIndex"], row)
+    np.testing.assert_array_equal(attributes["columnIndex"], column)
+    np.testing.assert_array_equal(attributes["_viewpoint"], [0, 0, 0])
+    hsurf.write(tmp_path / "back.e57", got, None, attributes)  # integer fields written back
+    _, again = hsurf.read(tmp_path / "back.e57")
+    for name in ("intensity", "rowIndex", "columnIndex"):
+        np.testing.assert_array_equal(again[name], attributes[name], err_msg=name)
+
+
 def test_round_trip_of_normals_and_fields(tmp_path):
     """hsurf's own E57: 64-bit coordinates (survey offsets exact), float32 normals in the
     normals extension (a NaN row kept), intensity and colours; pye57 reads it too."""
