@@ -176,7 +176,7 @@ def test_round_trip_of_normals_and_fields(tmp_path):
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     normals[9] = np.nan
     attributes = {"intensity": gen.random(400).astype(np.float32),
-                  "red": gen.integers(0, 256, 400).astype(np.uint8),
+                  "red": gen.integers(10, 200, 400).astype(np.uint8),  # limits 0..255 still
                   "green": gen.integers(0, 256, 400).astype(np.uint8),
                   "blue": gen.integers(0, 256, 400).astype(np.uint8),
                   "classification": np.ones(400, np.uint8)}  # no standard E57 field: dropped
@@ -189,12 +189,28 @@ def test_round_trip_of_normals_and_fields(tmp_path):
         assert got[name].dtype == attributes[name].dtype, name
         np.testing.assert_array_equal(got[name], attributes[name], err_msg=name)
     reader = pye57.E57(str(tmp_path / "w.e57"))
-    assert reader.get_header(0).point_fields[-3:] == ["nor:normalX", "nor:normalY",
-                                                      "nor:normalZ"]
+    header = reader.get_header(0)
+    assert header.point_fields[-3:] == ["nor:normalX", "nor:normalY", "nor:normalZ"]
+    limits = header["colorLimits"]  # 8-bit colours: full intensity at 255, whatever the data
+    assert [limits[f"colorRed{end}"].value() for end in ("Minimum", "Maximum")] == [0, 255]
     raw = reader.read_scan(0, intensity=True, colors=True, ignore_missing_fields=True)
     reader.close()
     np.testing.assert_array_equal(raw["cartesianX"], points[:, 0])
     np.testing.assert_array_equal(raw["colorBlue"], attributes["blue"])
+
+
+def test_16_bit_colours_keep_their_range(tmp_path):
+    points = np.random.default_rng(2).normal(size=(30, 3))
+    colours = {name: np.arange(30, dtype=np.uint16) * 1000 + 7 for name in ("red", "green",
+                                                                           "blue")}
+    hsurf.write(tmp_path / "c.e57", points, None, colours)
+    _, got = hsurf.read(tmp_path / "c.e57")
+    for name, values in colours.items():
+        assert got[name].dtype == np.uint16
+        np.testing.assert_array_equal(got[name], values)
+    reader = pye57.E57(str(tmp_path / "c.e57"))
+    assert reader.get_header(0)["colorLimits"]["colorBlueMaximum"].value() == 65535
+    reader.close()
 
 
 def test_several_scans_round_trip_with_their_sensors(tmp_path):

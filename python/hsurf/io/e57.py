@@ -41,7 +41,8 @@ _CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
 _SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
 _NORMAL_FIELDS = ("nor:normalX", "nor:normalY", "nor:normalZ")
 _INVALID = ("cartesianInvalidState", "sphericalInvalidState")
-_RENAMED = {"colorRed": "red", "colorGreen": "green", "colorBlue": "blue"}
+_COLOURS = ("colorRed", "colorGreen", "colorBlue")
+_RENAMED = dict(zip(_COLOURS, ("red", "green", "blue"), strict=True))
 #: Standard per-point fields a writer stores when the attributes have them (E57 names).
 _STANDARD = ("intensity", "colorRed", "colorGreen", "colorBlue", "rowIndex", "columnIndex",
              "returnIndex", "returnCount", "timeStamp", "isIntensityInvalid", "isColorInvalid",
@@ -254,12 +255,17 @@ def _float_node(libe57: Any, image: Any, values: np.ndarray, single: bool) -> An
     return libe57.FloatNode(image, low, precision, low, high)
 
 
-def _prototype_field(libe57: Any, image: Any, values: np.ndarray) -> tuple[Any, np.ndarray]:
-    """The prototype node of a per-point field and the array to write it from."""
+def _prototype_field(libe57: Any, image: Any, name: str,
+                     values: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The prototype node of a per-point field and the array to write it from. Its declared
+    range is the data's, except for unsigned integer colours: their type's (0..255 or
+    0..65535), which readers take as full intensity."""
     if values.dtype.kind in "biu":
-        values = values.astype(_INTEGER)
-        low, high = (int(values.min()), int(values.max())) if values.size else (0, 0)
-        return libe57.IntegerNode(image, low, low, high), values
+        if name in _COLOURS and values.dtype.kind == "u" and values.dtype.itemsize <= 2:
+            low, high = 0, int(np.iinfo(values.dtype).max)
+        else:
+            low, high = (int(values.min()), int(values.max())) if values.size else (0, 0)
+        return libe57.IntegerNode(image, low, low, high), values.astype(_INTEGER)
     single = values.dtype.itemsize <= 4
     values = values.astype(np.float32 if single else np.float64)
     return _float_node(libe57, image, values, single), values
@@ -304,7 +310,7 @@ def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: 
         arrays[name] = np.ascontiguousarray(local[:, axis])
         nodes[name] = _float_node(libe57, image, arrays[name], single=False)
     for name, values in columns.items():
-        nodes[name], arrays[name] = _prototype_field(libe57, image, values)
+        nodes[name], arrays[name] = _prototype_field(libe57, image, name, values)
     for name, node in nodes.items():
         prototype.set(name, node)
     bounds = libe57.StructureNode(image)
@@ -314,9 +320,8 @@ def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: 
     scan.set("cartesianBounds", bounds)
     if "intensity" in nodes:
         scan.set("intensityLimits", _limits(libe57, image, ("intensity",), [nodes["intensity"]]))
-    colours = ("colorRed", "colorGreen", "colorBlue")
-    if all(name in nodes for name in colours):
-        scan.set("colorLimits", _limits(libe57, image, colours, [nodes[c] for c in colours]))
+    if all(name in nodes for name in _COLOURS):
+        scan.set("colorLimits", _limits(libe57, image, _COLOURS, [nodes[c] for c in _COLOURS]))
     pose = libe57.StructureNode(image)
     rotation = libe57.StructureNode(image)
     for name, value in zip("wxyz", (1.0, 0.0, 0.0, 0.0), strict=True):
