@@ -38,40 +38,59 @@ def _local(fields: dict[str, np.ndarray]) -> np.ndarray:
     return xyz.astype(np.float32).astype(np.float64)
 
 
-def _spherical_file(path, rae: np.ndarray, translation) -> None:
-    """One spherical scan (range, azimuth, elevation as doubles), written with libE57 itself."""
+def _new_file(path, scans: bool = True):
+    """A file written with libE57 itself: the root elements, and data3D unless `scans` is
+    False. Returns the image file."""
     image = libe57.ImageFile(str(path), "w")
     image.extensionsAdd("", libe57.E57_V1_0_URI)
     root = image.root()
     root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
-    root.set("guid", libe57.StringNode(image, "{spherical-test}"))
+    root.set("guid", libe57.StringNode(image, "{test}"))
     root.set("versionMajor", libe57.IntegerNode(image, 1))
     root.set("versionMinor", libe57.IntegerNode(image, 0))
-    root.set("data3D", libe57.VectorNode(image, True))
+    if scans:
+        root.set("data3D", libe57.VectorNode(image, True))
+    return image
+
+
+def _add_scan(image, prototype: dict, columns: dict[str, np.ndarray], translation=None):
+    """One scan of the given prototype nodes and column values (pose: a translation or none)."""
     scan = libe57.StructureNode(image)
-    root["data3D"].append(scan)
+    image.root()["data3D"].append(scan)
     scan.set("guid", libe57.StringNode(image, "{scan}"))
-    pose = libe57.StructureNode(image)
-    scan.set("pose", pose)
-    offset = libe57.StructureNode(image)
-    for name, value in zip("xyz", translation, strict=True):
-        offset.set(name, libe57.FloatNode(image, float(value)))
-    pose.set("translation", offset)  # a pose with no rotation: identity
-    prototype = libe57.StructureNode(image)
-    names = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
-    for name in names:
-        prototype.set(name, libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE))
-    prototype.set("sphericalInvalidState", libe57.IntegerNode(image, 0, 0, 2))
-    points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
+    if translation is not None:
+        pose = libe57.StructureNode(image)
+        scan.set("pose", pose)
+        offset = libe57.StructureNode(image)
+        for name, value in zip("xyz", translation, strict=True):
+            offset.set(name, libe57.FloatNode(image, float(value)))
+        pose.set("translation", offset)  # a pose with no rotation: identity
+    nodes = libe57.StructureNode(image)
+    for name, node in prototype.items():
+        nodes.set(name, node)
+    points = libe57.CompressedVectorNode(image, nodes, libe57.VectorNode(image, True))
     scan.set("points", points)
-    columns = [np.ascontiguousarray(rae[:, i]) for i in range(3)]
-    columns.append(np.where(np.arange(len(rae)) % 10 == 9, 1, 0).astype(np.int8))
-    buffers = libe57.VectorSourceDestBuffer()
-    for name, column in zip((*names, "sphericalInvalidState"), columns, strict=True):
-        buffers.append(libe57.SourceDestBuffer(image, name, column, len(rae), True, True))
+    columns = {name: np.ascontiguousarray(values) for name, values in columns.items()}
+    count = len(next(iter(columns.values())))
+    buffers = libe57.VectorSourceDestBuffer()  # holds no reference: `columns` keeps them
+    for name, values in columns.items():
+        buffers.append(libe57.SourceDestBuffer(image, name, values, count, True, True))
     writer = points.writer(buffers)
-    writer.write(len(rae))
+    writer.write(count)
     writer.close()
+
+
+def _spherical_file(path, rae: np.ndarray, translation) -> None:
+    """One spherical scan (range, azimuth, elevation as doubles); every tenth point invalid."""
+    image = _new_file(path)
+    names = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
+    prototype = {name: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                 for name in names}
+    prototype["sphericalInvalidState"] = libe57.IntegerNode(image, 0, 0, 2)
+    columns = {name: rae[:, i] for i, name in enumerate(names)}
+    columns["sphericalInvalidState"] = np.where(np.arange(len(rae)) % 10 == 9, 1, 0).astype(
+        np.int8)
+    _add_scan(image, prototype, columns, translation)
     image.close()
 
 
@@ -123,35 +142,16 @@ def test_scaled_integer_coordinates_without_a_pose(tmp_path):
     counts = gen.integers(-200_000, 200_000, (n, 3))  # x 0.1 mm: +-20 m
     intensity = gen.integers(0, 2048, n)
     row, column = np.divmod(np.arange(n), 25)
-    image = libe57.ImageFile(str(tmp_path / "scaled.e57"), "w")
-    image.extensionsAdd("", libe57.E57_V1_0_URI)
-    root = image.root()
-    root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
-    root.set("guid", libe57.StringNode(image, "{scaled}"))
-    root.set("versionMajor", libe57.IntegerNode(image, 1))
-    root.set("versionMinor", libe57.IntegerNode(image, 0))
-    root.set("data3D", libe57.VectorNode(image, True))
-    scan = libe57.StructureNode(image)
-    root["data3D"].append(scan)
-    scan.set("guid", libe57.StringNode(image, "{scan}"))
-    prototype = libe57.StructureNode(image)
-    for name in ("cartesianX", "cartesianY", "cartesianZ"):
-        prototype.set(name, libe57.ScaledIntegerNode(image, 0, -200_000, 200_000, 1e-4, 0.0))
-    prototype.set("intensity", libe57.IntegerNode(image, 0, 0, 2047))
-    prototype.set("rowIndex", libe57.IntegerNode(image, 0, 0, 9))
-    prototype.set("columnIndex", libe57.IntegerNode(image, 0, 0, 24))
-    points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
-    scan.set("points", points)
+    image = _new_file(tmp_path / "scaled.e57")
+    prototype = {name: libe57.ScaledIntegerNode(image, 0, -200_000, 200_000, 1e-4, 0.0)
+                 for name in ("cartesianX", "cartesianY", "cartesianZ")}
+    prototype["intensity"] = libe57.IntegerNode(image, 0, 0, 2047)
+    prototype["rowIndex"] = libe57.IntegerNode(image, 0, 0, 9)
+    prototype["columnIndex"] = libe57.IntegerNode(image, 0, 0, 24)
     columns = {"cartesianX": counts[:, 0] * 1e-4, "cartesianY": counts[:, 1] * 1e-4,
                "cartesianZ": counts[:, 2] * 1e-4, "intensity": intensity.astype(np.int16),
                "rowIndex": row.astype(np.int16), "columnIndex": column.astype(np.int16)}
-    buffers = libe57.VectorSourceDestBuffer()
-    for name, values in columns.items():
-        buffers.append(libe57.SourceDestBuffer(image, name, np.ascontiguousarray(values), n,
-                                               True, True))
-    writer = points.writer(buffers)
-    writer.write(n)
-    writer.close()
+    _add_scan(image, prototype, columns)
     image.close()
     got, attributes = hsurf.read(tmp_path / "scaled.e57")
     np.testing.assert_allclose(got, counts * 1e-4, rtol=0, atol=1e-12)
@@ -290,20 +290,9 @@ def test_damaged_files_name_themselves(tmp_path):
         message = str(caught.value)
         assert message.startswith(f"{tmp_path / name}: ") and "\n" not in message, message
     images_only = tmp_path / "images.e57"
-    _no_scans(images_only)
+    _new_file(images_only, scans=False).close()
     with pytest.raises(PointCloudFileError, match="holds no 3D scans"):
         hsurf.read(images_only)
-
-
-def _no_scans(path) -> None:
-    image = libe57.ImageFile(str(path), "w")
-    image.extensionsAdd("", libe57.E57_V1_0_URI)
-    root = image.root()
-    root.set("formatName", libe57.StringNode(image, "ASTM E57 3D Imaging Data File"))
-    root.set("guid", libe57.StringNode(image, "{no-scans}"))
-    root.set("versionMajor", libe57.IntegerNode(image, 1))
-    root.set("versionMinor", libe57.IntegerNode(image, 0))
-    image.close()
 
 
 def test_without_pye57_e57_is_a_one_line_error(tmp_path, monkeypatch, capsys):

@@ -137,11 +137,7 @@ def _read_fields(libe57: Any, image: Any, scan: Any) -> dict[str, np.ndarray]:
             fields[name] = np.empty(count, dtype)
     if not fields or count == 0:
         return fields
-    capacity = min(count, _CHUNK)
-    chunks = {name: np.empty(capacity, array.dtype) for name, array in fields.items()}
-    buffers = libe57.VectorSourceDestBuffer()
-    for name, chunk in chunks.items():
-        buffers.append(libe57.SourceDestBuffer(image, name, chunk, capacity, True, True))
+    chunks, buffers = _chunk_buffers(libe57, image, fields)
     reader = points.reader(buffers)
     try:
         done = 0
@@ -156,6 +152,19 @@ def _read_fields(libe57: Any, image: Any, scan: Any) -> dict[str, np.ndarray]:
     finally:
         reader.close()
     return fields
+
+
+def _chunk_buffers(libe57: Any, image: Any,
+                   arrays: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], Any]:
+    """Chunk arrays (up to _CHUNK records, the dtypes of `arrays`) and libE57 buffers over
+    them, converting and scaling, for a reader or writer of the fields named by `arrays`.
+    The buffers hold raw pointers: the caller keeps the chunks alive while they are used."""
+    capacity = min(len(next(iter(arrays.values()))), _CHUNK)
+    chunks = {name: np.empty(capacity, array.dtype) for name, array in arrays.items()}
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, chunk in chunks.items():
+        buffers.append(libe57.SourceDestBuffer(image, name, chunk, capacity, True, True))
+    return chunks, buffers
 
 
 def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -337,11 +346,8 @@ def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: 
     count = len(local)
     if count == 0:
         return
-    capacity = min(count, _CHUNK)
-    chunks = {name: np.empty(capacity, array.dtype) for name, array in arrays.items()}
-    buffers = libe57.VectorSourceDestBuffer()
-    for name, chunk in chunks.items():
-        buffers.append(libe57.SourceDestBuffer(image, name, chunk, capacity, True, True))
+    chunks, buffers = _chunk_buffers(libe57, image, arrays)
+    capacity = len(next(iter(chunks.values())))
     writer = points.writer(buffers)
     try:
         for start in range(0, count, capacity):
