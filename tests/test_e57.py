@@ -3,6 +3,7 @@ extension, round trips, orientation towards each point's own scanner, damaged fi
 
 from __future__ import annotations
 
+import signal
 import sys
 
 import numpy as np
@@ -53,18 +54,29 @@ def _new_file(path, scans: bool = True):
     return image
 
 
-def _add_scan(image, prototype: dict, columns: dict[str, np.ndarray], translation=None):
-    """One scan of the given prototype nodes and column values (pose: a translation or none)."""
+def _add_scan(image, prototype: dict, columns: dict[str, np.ndarray], translation=None,
+              rotation=None, colour_limits=None):
+    """One scan of the given prototype nodes and column values; a pose when `translation` or
+    `rotation` (w, x, y, z) is given, ``colorLimits`` (minimum, maximum) when asked."""
     scan = libe57.StructureNode(image)
     image.root()["data3D"].append(scan)
     scan.set("guid", libe57.StringNode(image, "{scan}"))
-    if translation is not None:
+    if translation is not None or rotation is not None:
         pose = libe57.StructureNode(image)
         scan.set("pose", pose)
-        offset = libe57.StructureNode(image)
-        for name, value in zip("xyz", translation, strict=True):
-            offset.set(name, libe57.FloatNode(image, float(value)))
-        pose.set("translation", offset)  # a pose with no rotation: identity
+        for part, names, values in (("translation", "xyz", translation),
+                                    ("rotation", "wxyz", rotation)):
+            if values is not None:
+                node = libe57.StructureNode(image)
+                for name, value in zip(names, values, strict=True):
+                    node.set(name, libe57.FloatNode(image, float(value)))
+                pose.set(part, node)
+    if colour_limits is not None:
+        limits = libe57.StructureNode(image)
+        for colour in ("colorRed", "colorGreen", "colorBlue"):
+            limits.set(f"{colour}Minimum", libe57.IntegerNode(image, colour_limits[0]))
+            limits.set(f"{colour}Maximum", libe57.IntegerNode(image, colour_limits[1]))
+        scan.set("colorLimits", limits)
     nodes = libe57.StructureNode(image)
     for name, node in prototype.items():
         nodes.set(name, node)
@@ -160,11 +172,103 @@ def test_scaled_integer_coordinates_without_a_pose(tmp_path):
     assert attributes["rowIndex"].dtype == np.uint8
     np.testing.assert_array_equal(attributes["rowIndex"], row)
     np.testing.assert_array_equal(attributes["columnIndex"], column)
-    np.testing.assert_array_equal(attributes["_viewpoint"], [0, 0, 0])
+    assert "_viewpoint" not in attributes  # no pose: where the scanner stood is not known
     hsurf.write(tmp_path / "back.e57", got, None, attributes)  # integer fields written back
     _, again = hsurf.read(tmp_path / "back.e57")
     for name in ("intensity", "rowIndex", "columnIndex"):
         np.testing.assert_array_equal(again[name], attributes[name], err_msg=name)
+
+
+def test_normals_turn_with_the_scan_pose(tmp_path):
+    """nor: normals are directions in the scan's frame: the pose's rotation turns them (and
+    its translation does not move them), as it turns the points."""
+    image = _new_file(tmp_path / "turned.e57")
+    grid = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0)), -1).reshape(-1, 2)
+    columns = {"cartesianX": grid[:, 0], "cartesianY": grid[:, 1],
+               "cartesianZ": np.zeros(100),  # the plane z = 0 of the scan, normals +z
+               "nor:normalX": np.zeros(100, np.float32), "nor:normalY": np.zeros(100, np.float32),
+               "nor:normalZ": np.ones(100, np.float32)}
+    image.extensionsAdd("nor", "http://www.libe57.org/E57_NOR_surface_normals.txt")
+    prototype = {name: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                 for name in ("cartesianX", "cartesianY", "cartesianZ")}
+    prototype.update({name: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_SINGLE)
+                      for name in ("nor:normalX", "nor:normalY", "nor:normalZ")})
+    quarter = (np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0)  # 90 degrees about x
+    _add_scan(image, prototype, columns, translation=(5.0, 6.0, 7.0), rotation=quarter)
+    image.close()
+    points, attributes = hsurf.read(tmp_path / "turned.e57")
+    np.testing.assert_allclose(points[:, 1], 6.0, atol=1e-12)  # the plane is now y = 6
+    np.testing.assert_allclose(attributes["normals"], np.tile([0, -1, 0], (100, 1)), atol=1e-6)
+
+
+def test_colour_depths_follow_the_limits_and_agree_across_scans(tmp_path):
+    """Colours come as 8 or 16 bits by what means full intensity (colorLimits, else the
+    field's declared range); another range is stretched over 16 bits; scans of both depths
+    merge as 16 bits."""
+    image = _new_file(tmp_path / "depths.e57")
+    names = ("colorRed", "colorGreen", "colorBlue")
+    for top, limits, value in ((255, None, 255), (65535, None, 65535), (65535, (0, 255), 128),
+                               (1023, None, 1023)):
+        prototype = {axis: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                     for axis in ("cartesianX", "cartesianY", "cartesianZ")}
+        prototype.update({name: libe57.IntegerNode(image, 0, 0, top) for name in names})
+        columns = {axis: np.arange(4.0) for axis in ("cartesianX", "cartesianY", "cartesianZ")}
+        columns.update({name: np.full(4, value, np.longlong) for name in names})
+        _add_scan(image, prototype, columns, colour_limits=limits)
+    image.close()
+    _, attributes = hsurf.read(tmp_path / "depths.e57")
+    assert attributes["red"].dtype == np.uint16
+    # white at 8 bits, white at 16 bits, 128 of 255, white at 10 bits
+    np.testing.assert_array_equal(attributes["blue"], np.repeat([65535, 65535, 128 * 257,
+                                                                 65535], 4))
+    image = _new_file(tmp_path / "eight.e57")
+    prototype = {axis: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                 for axis in ("cartesianX", "cartesianY", "cartesianZ")}
+    prototype.update({name: libe57.IntegerNode(image, 0, 0, 65535) for name in names})
+    columns = {axis: np.arange(3.0) for axis in ("cartesianX", "cartesianY", "cartesianZ")}
+    columns.update({name: np.array([0, 200, 300], np.longlong) for name in names})
+    _add_scan(image, prototype, columns, colour_limits=(0, 255))
+    image.close()
+    _, eight = hsurf.read(tmp_path / "eight.e57")
+    assert eight["green"].dtype == np.uint8
+    np.testing.assert_array_equal(eight["green"], [0, 200, 255])  # beyond the limit: saturated
+
+
+def test_full_disk_is_a_one_line_error_and_leaves_nothing(tmp_path, pca_model_bytes):
+    """A file size limit stands in for a full disk; libE57 meets it in a write or at close."""
+    import resource
+    import subprocess
+
+    pts, _ = noisy_sphere(3000)
+    hsurf.write(tmp_path / "in.xyz", pts)
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    out = tmp_path / "out"
+    out.mkdir()
+    hsurf.write(out / "probe.e57", pts, pts.astype(np.float32))
+    size = (out / "probe.e57").stat().st_size
+    (out / "probe.e57").unlink()
+
+    for cut in (size // 2, size - 300):
+        def limit(cut=cut):
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (cut, resource.RLIM_INFINITY))
+
+        done = subprocess.run(
+            [sys.executable, "-m", "hsurf", "normals", str(tmp_path / "in.xyz"), "-o",
+             str(out / "n.e57"), "--model", str(tmp_path / "m.onnx"), "--quiet"],
+            capture_output=True, text=True, preexec_fn=limit, timeout=300)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2, done.stderr
+        assert len(lines) == 1 and lines[0].startswith("hsurf: error: "), done.stderr
+        assert "n.e57: writing failed" in lines[0], lines[0]
+        assert not list(out.iterdir()), cut
+
+
+def test_integers_beyond_64_bits_are_refused(tmp_path):
+    big = np.array([2**63 + 5, 1, 2], np.uint64)
+    with pytest.raises(InputError, match="'rowIndex': values up to 9223372036854775813"):
+        hsurf.write(tmp_path / "big.e57", np.zeros((3, 3)), None, {"rowIndex": big})
+    assert not list(tmp_path.iterdir())
 
 
 def test_round_trip_of_normals_and_fields(tmp_path):
@@ -184,7 +288,7 @@ def test_round_trip_of_normals_and_fields(tmp_path):
     back, got = hsurf.read(tmp_path / "w.e57")
     np.testing.assert_array_equal(back, points)
     np.testing.assert_array_equal(got["normals"], normals)
-    assert set(got) == {"normals", "intensity", "red", "green", "blue", "_viewpoint"}
+    assert set(got) == {"normals", "intensity", "red", "green", "blue"}  # no sensor given
     for name in ("intensity", "red", "green", "blue"):
         assert got[name].dtype == attributes[name].dtype, name
         np.testing.assert_array_equal(got[name], attributes[name], err_msg=name)
@@ -235,10 +339,23 @@ def test_several_scans_round_trip_with_their_sensors(tmp_path):
     np.testing.assert_allclose(mixed, points[grouped], rtol=0, atol=1e-12)
     np.testing.assert_array_equal(mixed_attributes["red"], attributes["red"][grouped])
     np.testing.assert_array_equal(mixed_attributes["scan"], attributes["scan"][grouped])
-    with pytest.raises(InputError, match="'scan' .* and '_scan_origins' .* must agree"):
-        hsurf.write(tmp_path / "bad.e57", points, None,
-                    {"scan": attributes["scan"] + 5, "_scan_origins": np.zeros((2, 3))})
-    assert not (tmp_path / "bad.e57").exists()
+    origins = attributes["_scan_origins"]
+    bad = {
+        "must index the 2 scan origins .0..1., got values 5..6":
+            {"scan": attributes["scan"] + 5, "_scan_origins": origins},
+        "must index .* got values -1..0": {"scan": attributes["scan"].astype(int) - 1,
+                                           "_scan_origins": origins},
+        r"must be \(150,\) integers, got shape \(150,\) dtype float64":
+            {"scan": attributes["scan"] * 1.0, "_scan_origins": origins},
+        "finite positions, got shape .2, 3. with NaN":
+            {"scan": attributes["scan"], "_scan_origins": origins * np.nan},
+        r"\['_scan_origins'\] needs attributes\['scan'\]": {"_scan_origins": origins},
+        r"\['_viewpoint'\] must be 3 finite numbers": {"_viewpoint": (np.inf, 0, 0)},
+    }
+    for message, given in bad.items():
+        with pytest.raises(InputError, match=message):
+            hsurf.write(tmp_path / "bad.e57", points, None, given)
+        assert not list(tmp_path.glob("*bad*")), message
 
 
 def test_empty_cloud_and_nan_coordinates(tmp_path):
@@ -272,6 +389,32 @@ def test_cli_orients_each_point_towards_its_own_scanner(tmp_path, pca_model_byte
     facing = np.einsum("ij,ij->i", attributes["normals"], truth[order])
     assert np.all(facing > 0.5)  # outward, both sides
     assert np.array_equal(attributes["scan"], np.repeat([0, 1], [east.sum(), (~east).sum()]))
+
+
+def test_cli_without_poses_or_with_nan_points(tmp_path, pca_model_bytes, capsys):
+    """A file whose scans have no pose places no scanner: no orientation by default, and
+    --orient viewpoint asks for --viewpoint. NaN coordinates cannot go to E57: refused
+    before any work, naming the input."""
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    pts, _ = noisy_sphere(300)
+    image = _new_file(tmp_path / "bare.e57")
+    axes = ("cartesianX", "cartesianY", "cartesianZ")
+    _add_scan(image, {a: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                      for a in axes}, {a: pts[:, i] for i, a in enumerate(axes)})
+    image.close()
+    common = ["--model", str(tmp_path / "m.onnx"), "--quiet"]
+    assert cli.main(["normals", str(tmp_path / "bare.e57"), "-o", str(tmp_path / "o.ply"),
+                     *common]) == 0
+    assert cli.main(["normals", str(tmp_path / "bare.e57"), "-o", str(tmp_path / "v.ply"),
+                     "--orient", "viewpoint", *common]) == 2
+    assert "states no sensor position" in capsys.readouterr().err
+    pts[5] = np.nan
+    hsurf.write(tmp_path / "nan.xyz", pts)
+    assert cli.main(["normals", str(tmp_path / "nan.xyz"), "-o", str(tmp_path / "n.e57"),
+                     *common]) == 2
+    err = capsys.readouterr().err
+    assert "nan.xyz: 1 points have NaN or infinite coordinates, which .e57 cannot" in err
+    assert not (tmp_path / "n.e57").exists()
 
 
 def test_damaged_files_name_themselves(tmp_path):

@@ -47,10 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
     parser.add_argument("input", type=Path, nargs="+",
-                        help="point cloud: .xyz .txt .pts .csv .ply .las .laz .pcd .npy .bin; "
+                        help="point cloud: .xyz .txt .pts .csv .ply .las .laz .pcd .npy .bin "
+                             ".e57; "
                              "or LAS/LAZ tiles: several files, folders or quoted glob patterns")
     parser.add_argument("-o", "--output", type=Path, required=True,
-                        help="result with normals: .ply .las .laz .pcd .xyz .txt .npy; for "
+                        help="result with normals: .ply .las .laz .pcd .e57 .xyz .txt .npy; for "
                              "tiles, the output folder")
     parser.add_argument("--model", type=Path, default=None,
                         help="ONNX model (default: the one shipped with hsurf)")
@@ -68,8 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="orient the normals: towards a viewpoint, or consistently over a "
                              "minimum spanning tree (Hoppe 1992). Default: 'viewpoint' when "
                              "--viewpoint is given or the input is a LiDAR .bin scan (4 or 5 "
-                             "columns; the sensor is at the origin) or an E57 file (each "
-                             "point towards its own scanner), else 'none'")
+                             "columns; the sensor is at the origin) or an E57 file whose "
+                             "scans have poses (each point towards its own scanner), else "
+                             "'none'")
     parser.add_argument("--viewpoint", type=_viewpoint, default=None, metavar="X,Y,Z",
                         help="sensor position for --orient viewpoint (default: the origin for "
                              ".bin scans, the VIEWPOINT of a .pcd file, each scan's position "
@@ -138,7 +140,8 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
     from ..errors import InputError
 
     lidar_bin = args.input.suffix.lower() == ".bin" and args.bin_columns in (4, 5)
-    scans = args.input.suffix.lower() == ".e57"  # each point's scanner is known
+    scans = args.input.suffix.lower() == ".e57" and (  # the file places its scanners
+        "_scan_origins" in attributes or "_viewpoint" in attributes)
     method = args.orient
     if method is None:
         method = "viewpoint" if args.viewpoint is not None or lidar_bin or scans else "none"
@@ -204,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     method, viewpoint = _orientation(args, attributes)
     engine = _engine(args)
     finite = np.isfinite(points).all(axis=1)
-    if args.output.suffix.lower() in las and not finite.all():
+    if args.output.suffix.lower() in (*las, ".e57") and not finite.all():
         raise InputError(
             f"{args.input}: {int((~finite).sum())} points have NaN or infinite coordinates, "
             f"which {args.output.suffix} cannot store; write .ply, .pcd, .xyz or .npy instead"

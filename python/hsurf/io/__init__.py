@@ -98,7 +98,7 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
     if normals and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "
-            ".ply, .las/.laz, .pcd, .xyz or .npy"
+            ".ply, .las/.laz, .pcd, .e57, .xyz or .npy"
         )
     las.check_laz_backend(path)
     if fmt.name == "E57":
@@ -150,7 +150,7 @@ def write(
     if normals is not None and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files cannot store normals; write .ply, .las/.laz, .pcd, "
-            ".xyz or .npy"
+            ".e57, .xyz or .npy"
         )
     attributes = dict(attributes or {})
     if NORMALS in attributes and np.shape(attributes[NORMALS]) != points.shape:

@@ -2,29 +2,35 @@
 of libE57Format (optional: ``pip install 'hsurf[e57]'``).
 
 Reading: every 3D scan of the file (``data3D``), in file order, in the file's coordinates:
-each scan's pose (rotation quaternion and translation) is applied, and spherical coordinates
-(range, azimuth, elevation) are converted first. Points flagged invalid
-(``cartesianInvalidState`` or ``sphericalInvalidState`` not 0: no range, or none at all) are
-left out. Every other numeric field becomes an attribute: ``colorRed``/``colorGreen``/
-``colorBlue`` as ``red``/``green``/``blue`` (uint8 when their limits fit 8 bits, as
-:mod:`hsurf.io.colours` expects), the E57 normals extension's ``nor:normalX/Y/Z`` as
-``"normals"``, the others under their E57 names (``intensity``, ``rowIndex``, ``timeStamp``,
-...; an extension's ``prefix:name`` as ``prefix_name``), in the smallest dtype that holds the
-field's declared range. A field missing from some of the scans is left out. The sensor
-positions: ``"_viewpoint"`` (3,) for a file of one scan (its pose's translation); with several
-scans, ``"scan"`` (per-point index of the scan, in file order) and ``"_scan_origins"`` (S, 3)
-float64, so that ``_scan_origins[scan]`` is each point's own sensor position.
+each scan's pose (rotation quaternion and translation) is applied, to the points and (its
+rotation only) to their normals, and spherical coordinates (range, azimuth, elevation) are
+converted first. Points flagged invalid (``cartesianInvalidState`` or
+``sphericalInvalidState`` not 0: no range, or none at all) are left out. Every other numeric
+field becomes an attribute: the E57 normals extension's ``nor:normalX/Y/Z`` as
+``"normals"``; ``colorRed``/``colorGreen``/``colorBlue`` as ``red``/``green``/``blue``, uint8
+when full intensity is 255 and uint16 when it is 65535 (the scan's ``colorLimits``, else the
+fields' declared range; another range is stretched over 16 bits, and 8-bit scans widen to 16
+bits when another scan has 16), as :mod:`hsurf.io.colours` expects; the others under their
+E57 names (``intensity``, ``rowIndex``, ``timeStamp``, ...; an extension's ``prefix:name`` as
+``prefix_name``), in the smallest dtype that holds the field's declared range. A field
+missing from some of the scans is left out. With several scans, ``"scan"`` is each point's
+scan (in file order). Where the scans have poses, the scanners' positions are known:
+``"_viewpoint"`` (3,) for a file of one scan, else ``"_scan_origins"`` (S, 3) float64, so that
+``_scan_origins[scan]`` is each point's own scanner.
 
 Writing: one scan per sensor, coordinates as 64-bit floats in the scan's frame (the sensor
-at its origin; the pose is a translation to ``_scan_origins[s]`` or ``"_viewpoint"``, else
-none), normals as float32 ``nor:normalX/Y/Z``, and the standard per-point fields among the
-attributes (``intensity``, colours, row / column / return indices, ``timeStamp`` and the
-invalid flags). E57 has no place for other attributes without an extension, so they are not
-written.
+at its origin: the pose is a translation to ``_scan_origins[s]`` or ``"_viewpoint"``; no pose
+when neither is given), normals as float32 ``nor:normalX/Y/Z``, and the standard per-point
+fields among the attributes (``intensity``, colours with the limits that mean full
+intensity, row / column / return indices, ``timeStamp`` and the invalid flags). E57 has no
+place for other attributes without an extension, so they are not written. A scan's
+coordinates are stored relative to its sensor, so they read back within a rounding step of
+the sensor's coordinates (exactly when no sensor is given).
 """
 
 from __future__ import annotations
 
+import contextlib
 import uuid
 from pathlib import Path
 from typing import Any
@@ -48,6 +54,9 @@ _STANDARD = ("intensity", "colorRed", "colorGreen", "colorBlue", "rowIndex", "co
              "returnIndex", "returnCount", "timeStamp", "isIntensityInvalid", "isColorInvalid",
              "isTimeStampInvalid")
 _CHUNK = 1 << 20  # records per read or write call
+#: How libE57Format's messages end when the file system failed it.
+_IO_ERRORS = ("(ErrorWriteFailed)", "(ErrorReadFailed)", "(ErrorLSeekFailed)",
+              "(ErrorCloseFailed)", "(ErrorOpenFailed)")
 #: pye57's buffers take the integer formats b B h H l L q, where l and L mean 32 bits (as on
 #: Windows) though NumPy's int64 is l on Linux: wider integers go through long long (q).
 _INTEGER = np.longlong
@@ -123,20 +132,25 @@ def _translation(scan: Any) -> np.ndarray:
     return np.array([float(translation[name].value()) for name in ("x", "y", "z")])
 
 
-def _read_fields(libe57: Any, image: Any, scan: Any) -> dict[str, np.ndarray]:
-    """Every numeric prototype field of one scan, as full-length arrays."""
+def _read_fields(libe57: Any, image: Any,
+                 scan: Any) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int]]]:
+    """Every numeric prototype field of one scan, as full-length arrays, and the declared
+    (minimum, maximum) of its integer fields."""
     points = scan["points"]
     prototype = libe57.StructureNode(points.prototype())
     count = int(points.childCount())
     fields: dict[str, np.ndarray] = {}
+    ranges: dict[str, tuple[int, int]] = {}
     for i in range(prototype.childCount()):
         node = _typed(libe57, prototype.get(i))
         if node is not None:
             name = prototype.get(i).elementName()
             dtype = np.float64 if name in _CARTESIAN + _SPHERICAL else _field_dtype(libe57, node)
             fields[name] = np.empty(count, dtype)
+            if isinstance(node, libe57.IntegerNode):
+                ranges[name] = (int(node.minimum()), int(node.maximum()))
     if not fields or count == 0:
-        return fields
+        return fields, ranges
     chunks, buffers = _chunk_buffers(libe57, image, fields)
     reader = points.reader(buffers)
     try:
@@ -151,7 +165,40 @@ def _read_fields(libe57: Any, image: Any, scan: Any) -> dict[str, np.ndarray]:
             done += got
     finally:
         reader.close()
-    return fields
+    return fields, ranges
+
+
+def _colour_range(libe57: Any, scan: Any, ranges: dict[str, tuple[int, int]],
+                  name: str) -> tuple[float, float] | None:
+    """The values of a colour field that mean none and full intensity: the scan's
+    ``colorLimits`` when it states them, else the field's declared range (None for a
+    floating-point field without limits)."""
+    ends = (f"{name}Minimum", f"{name}Maximum")
+    if all(scan.isDefined(f"colorLimits/{end}") for end in ends):
+        low, high = (scan["colorLimits"][end].value() for end in ends)
+        if all(isinstance(v, int | float) for v in (low, high)):
+            return float(low), float(high)
+    return ranges.get(name)
+
+
+def _standard_colours(libe57: Any, scan: Any, fields: dict[str, np.ndarray],
+                      ranges: dict[str, tuple[int, int]]) -> None:
+    """In place: integer colour fields as uint8 (full intensity 255) or uint16 (65535), from
+    their range (:func:`_colour_range`); other ranges are stretched over 16 bits, values
+    beyond the range saturate. Floating-point colours stay as they are."""
+    for name in _COLOURS:
+        values = fields.get(name)
+        span = _colour_range(libe57, scan, ranges, name)
+        if values is None or span is None or values.dtype.kind not in "iu":
+            continue
+        low, high = span
+        if (low, high) == (0, 255):
+            fields[name] = np.clip(values, 0, 255).astype(np.uint8)
+        elif (low, high) == (0, 65535):
+            fields[name] = np.clip(values, 0, 65535).astype(np.uint16)
+        elif high > low:
+            scaled = (values.astype(np.float64) - low) * (65535 / (high - low))
+            fields[name] = np.clip(np.round(scaled), 0, 65535).astype(np.uint16)
 
 
 def _chunk_buffers(libe57: Any, image: Any,
@@ -168,8 +215,10 @@ def _chunk_buffers(libe57: Any, image: Any,
 
 
 def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """One scan's valid points (N, 3) float64 in file coordinates, and its other fields."""
-    fields = _read_fields(libe57, image, scan)
+    """One scan's valid points (N, 3) float64 in file coordinates, and its other fields
+    (normals turned into file coordinates too, colours as :func:`_standard_colours` says)."""
+    fields, ranges = _read_fields(libe57, image, scan)
+    _standard_colours(libe57, scan, fields, ranges)
     if all(name in fields for name in _CARTESIAN):
         local = np.column_stack([fields[name] for name in _CARTESIAN])
     elif all(name in fields for name in _SPHERICAL):
@@ -186,8 +235,14 @@ def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[st
             valid &= fields[name] == 0
     for name in _CARTESIAN + _SPHERICAL + _INVALID:
         fields.pop(name, None)
-    points = local[valid] @ _rotation(scan).T + _translation(scan)
-    return points, {name: array[valid] for name, array in fields.items()}
+    turn = _rotation(scan)
+    points = local[valid] @ turn.T + _translation(scan)
+    kept = {name: array[valid] for name, array in fields.items()}
+    if all(name in kept for name in _NORMAL_FIELDS):  # directions: rotated, not moved
+        normals = np.column_stack([kept[name] for name in _NORMAL_FIELDS]) @ turn.T
+        for axis, name in enumerate(_NORMAL_FIELDS):
+            kept[name] = normals[:, axis].astype(kept[name].dtype)
+    return points, kept
 
 
 def _attribute_name(field: str) -> str:
@@ -207,6 +262,7 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
             raise PointCloudFileError(f"{path}: the E57 file holds no 3D scans (data3D)")
         data3d = root["data3D"]
         scans = [_scan_cloud(libe57, image, data3d[i]) for i in range(data3d.childCount())]
+        posed = all(data3d[i].isDefined("pose") for i in range(data3d.childCount()))
         origins = np.array([_translation(data3d[i]) for i in range(data3d.childCount())])
     except libe57.E57Exception as exc:
         raise PointCloudFileError(f"{path}: cannot read as E57: {_message(exc)}") from None
@@ -214,6 +270,11 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
         image.close()
     points = np.concatenate([cloud for cloud, _ in scans])
     common = [name for name in scans[0][1] if all(name in fields for _, fields in scans)]
+    for name in set(common) & set(_COLOURS):  # one depth for all scans: 8 bits widen to 16
+        if any(fields[name].dtype == np.uint16 for _, fields in scans):
+            for _, fields in scans:
+                if fields[name].dtype == np.uint8:
+                    fields[name] = fields[name].astype(np.uint16) * np.uint16(257)
     attributes: Attributes = {}
     for name in common:
         attributes[_attribute_name(name)] = np.concatenate([fields[name] for _, fields in scans])
@@ -222,37 +283,48 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
             [attributes.pop(_attribute_name(name)) for name in _NORMAL_FIELDS]
         ).astype(np.float32)
     if len(scans) == 1:
-        attributes[VIEWPOINT] = origins[0]
+        if posed:
+            attributes[VIEWPOINT] = origins[0]
     else:
         kind = np.uint16 if len(scans) <= np.iinfo(np.uint16).max else np.uint32
         attributes[SCAN] = np.repeat(np.arange(len(scans), dtype=kind),
                                      [len(cloud) for cloud, _ in scans])
-        attributes[SCAN_ORIGINS] = origins
+        if posed:
+            attributes[SCAN_ORIGINS] = origins
     return points, attributes
 
 
-def _groups(n: int, attributes: Attributes) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(row indices, sensor position) of each scan to write."""
+def _groups(n: int, attributes: Attributes) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """(row indices, sensor position or None when unknown) of each scan to write."""
     origins = attributes.get(SCAN_ORIGINS)
     scan = attributes.get(SCAN)
-    if origins is not None and scan is not None:
-        origins = np.asarray(origins, dtype=np.float64)
-        scan = np.asarray(scan)
-        if (origins.ndim != 2 or origins.shape[1] != 3 or scan.shape != (n,)
-                or scan.dtype.kind not in "iu"
-                or (n and (scan.min() < 0 or scan.max() >= len(origins)))):
-            raise InputError(f"attributes {SCAN!r} ({n} indices) and {SCAN_ORIGINS!r} "
-                             f"((S, 3) positions) must agree, got shapes {scan.shape} and "
-                             f"{origins.shape}")
-        order = np.argsort(scan, kind="stable")
-        bounds = np.searchsorted(scan[order], np.arange(len(origins) + 1))
-        return [(order[bounds[s]:bounds[s + 1]], origins[s]) for s in range(len(origins))
-                if bounds[s + 1] > bounds[s] or n == 0]
-    viewpoint = attributes.get(VIEWPOINT)
-    origin = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
-    if origin.shape != (3,) or not np.isfinite(origin).all():
-        origin = np.zeros(3)
-    return [(np.arange(n), origin)]
+    if origins is None:
+        viewpoint = attributes.get(VIEWPOINT)
+        origin = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+        if origin is not None and (origin.shape != (3,) or not np.isfinite(origin).all()):
+            raise InputError(f"attributes[{VIEWPOINT!r}] must be 3 finite numbers, got "
+                             f"{viewpoint!r}")
+        return [(np.arange(n), origin)]
+    origins = np.asarray(origins, dtype=np.float64)
+    if origins.ndim != 2 or origins.shape[1] != 3 or not np.isfinite(origins).all():
+        raise InputError(f"attributes[{SCAN_ORIGINS!r}] must be (S, 3) finite positions, got "
+                         f"shape {origins.shape}" + ("" if origins.ndim != 2 or
+                                                     origins.shape[1] != 3 else
+                                                     " with NaN or infinite values"))
+    if scan is None:
+        raise InputError(f"attributes[{SCAN_ORIGINS!r}] needs attributes[{SCAN!r}], the scan "
+                         "of each point")
+    scan = np.asarray(scan)
+    if scan.shape != (n,) or scan.dtype.kind not in "iu":
+        raise InputError(f"attributes[{SCAN!r}] must be ({n},) integers, got shape "
+                         f"{scan.shape} dtype {scan.dtype}")
+    if n and (scan.min() < 0 or scan.max() >= len(origins)):
+        raise InputError(f"attributes[{SCAN!r}] must index the {len(origins)} scan origins "
+                         f"(0..{len(origins) - 1}), got values {scan.min()}..{scan.max()}")
+    order = np.argsort(scan, kind="stable")
+    bounds = np.searchsorted(scan[order], np.arange(len(origins) + 1))
+    return [(order[bounds[s]:bounds[s + 1]], origins[s]) for s in range(len(origins))
+            if bounds[s + 1] > bounds[s] or n == 0]
 
 
 def _float_node(libe57: Any, image: Any, values: np.ndarray, single: bool) -> Any:
@@ -270,14 +342,30 @@ def _prototype_field(libe57: Any, image: Any, name: str,
     range is the data's, except for unsigned integer colours: their type's (0..255 or
     0..65535), which readers take as full intensity."""
     if values.dtype.kind in "biu":
-        if name in _COLOURS and values.dtype.kind == "u" and values.dtype.itemsize <= 2:
-            low, high = 0, int(np.iinfo(values.dtype).max)
-        else:
-            low, high = (int(values.min()), int(values.max())) if values.size else (0, 0)
+        low, high = (int(values.min()), int(values.max())) if values.size else (0, 0)
+        if high > np.iinfo(np.int64).max:
+            raise InputError(f"attribute {name!r}: values up to {high} do not fit E57's 64-bit "
+                             "signed integers")
+        if name in _COLOURS and low >= 0:  # declared: the range meaning full intensity
+            low, high = 0, _full_scale(values.dtype, high)
         return libe57.IntegerNode(image, low, low, high), values.astype(_INTEGER)
     single = values.dtype.itemsize <= 4
     values = values.astype(np.float32 if single else np.float64)
-    return _float_node(libe57, image, values, single), values
+    node = _float_node(libe57, image, values, single)
+    if name in _COLOURS and node.minimum() >= 0 and node.maximum() <= 255:
+        precision = node.precision()
+        node = libe57.FloatNode(image, 0.0, precision, 0.0, 1.0 if node.maximum() <= 1 else 255.0)
+    return node, values
+
+
+def _full_scale(dtype: np.dtype, largest: int) -> int:
+    """Full intensity of integer colours: 255 for uint8, 65535 for uint16, else the
+    smallest of 255, 65535 and `largest` that holds `largest`."""
+    if dtype == np.uint8:
+        return 255
+    if dtype == np.uint16:
+        return 65535
+    return 255 if largest <= 255 else 65535 if largest <= 65535 else largest
 
 
 def _root(libe57: Any, image: Any) -> None:
@@ -305,8 +393,8 @@ def _limits(libe57: Any, image: Any, names: tuple[str, ...], nodes: list[Any]) -
     return limits
 
 
-def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: np.ndarray,
-                columns: dict[str, np.ndarray]) -> None:
+def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray,
+                origin: np.ndarray | None, columns: dict[str, np.ndarray]) -> None:
     scan = libe57.StructureNode(image)
     image.root()["data3D"].append(scan)
     scan.set("guid", libe57.StringNode(image, f"{{{uuid.uuid4()}}}"))
@@ -331,16 +419,17 @@ def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray, origin: 
         scan.set("intensityLimits", _limits(libe57, image, ("intensity",), [nodes["intensity"]]))
     if all(name in nodes for name in _COLOURS):
         scan.set("colorLimits", _limits(libe57, image, _COLOURS, [nodes[c] for c in _COLOURS]))
-    pose = libe57.StructureNode(image)
-    rotation = libe57.StructureNode(image)
-    for name, value in zip("wxyz", (1.0, 0.0, 0.0, 0.0), strict=True):
-        rotation.set(name, libe57.FloatNode(image, value))
-    translation = libe57.StructureNode(image)
-    for name, value in zip("xyz", origin, strict=True):
-        translation.set(name, libe57.FloatNode(image, float(value)))
-    pose.set("rotation", rotation)
-    pose.set("translation", translation)
-    scan.set("pose", pose)
+    if origin is not None:  # no pose where the sensor is not known
+        pose = libe57.StructureNode(image)
+        rotation = libe57.StructureNode(image)
+        for name, value in zip("wxyz", (1.0, 0.0, 0.0, 0.0), strict=True):
+            rotation.set(name, libe57.FloatNode(image, value))
+        translation = libe57.StructureNode(image)
+        for name, value in zip("xyz", origin, strict=True):
+            translation.set(name, libe57.FloatNode(image, float(value)))
+        pose.set("rotation", rotation)
+        pose.set("translation", translation)
+        scan.set("pose", pose)
     points = libe57.CompressedVectorNode(image, prototype, libe57.VectorNode(image, True))
     scan.set("points", points)
     count = len(local)
@@ -386,15 +475,22 @@ def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
         image = libe57.ImageFile(str(path), "w")
     except libe57.E57Exception as exc:
         raise OSError(_message(exc)) from None
+    closing = False
     try:
         _root(libe57, image)
         for index, (rows, origin) in enumerate(groups):
-            local = np.asarray(points[rows], dtype=np.float64) - origin
+            local = np.asarray(points[rows], dtype=np.float64)
+            if origin is not None:
+                local = local - origin
             _write_scan(libe57, image, index, local, origin,
                         {name: values[rows] for name, values in columns.items()})
+        closing = True
+        image.close()  # writes the XML section: a full disk shows here
     except BaseException as exc:
-        image.cancel()  # closes and deletes the unfinished file
-        if isinstance(exc, libe57.E57Exception):
-            raise ValueError(_message(exc)) from None
+        with contextlib.suppress(Exception):
+            image.cancel()  # closes and deletes the unfinished file
+        if isinstance(exc, libe57.E57Exception | IndexError):
+            # libE57 reports a full disk as its own error, from a write or from close()
+            failed = closing or _message(exc).endswith(_IO_ERRORS)
+            raise (OSError if failed else ValueError)(_message(exc)) from None
         raise
-    image.close()

@@ -61,7 +61,8 @@ def write_bin(
     """x, y, z and the extra columns described in the module docstring, as float32 rows."""
     if normals is not None:
         raise PointCloudFileError(
-            f"{path}: a .bin scan cannot store normals; write .ply, .pcd, .las/.laz, .xyz or .npy"
+            f"{path}: a .bin scan cannot store normals; write .ply, .pcd, .las/.laz, .e57, .xyz "
+            "or .npy"
         )
     n = len(points)
     numbered = sorted(
