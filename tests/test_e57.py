@@ -315,6 +315,17 @@ def test_16_bit_colours_keep_their_range(tmp_path):
     reader = pye57.E57(str(tmp_path / "c.e57"))
     assert reader.get_header(0)["colorLimits"]["colorBlueMaximum"].value() == 65535
     reader.close()
+    # Integer colours of another type and float colours: limits that mean full intensity
+    for given, top in (({"red": np.array([11, 200, 90])}, 255),
+                       ({"red": np.array([0.1, 0.5, 0.25])}, 1.0),
+                       ({"red": np.array([3.0, 200.0, 90.0])}, 255.0)):
+        channels = {name: given["red"] for name in ("red", "green", "blue")}
+        hsurf.write(tmp_path / "o.e57", points[:3], None, channels)
+        reader = pye57.E57(str(tmp_path / "o.e57"))
+        limits = reader.get_header(0)["colorLimits"]
+        assert (limits["colorRedMinimum"].value(), limits["colorRedMaximum"].value()) == (0, top)
+        reader.close()
+        np.testing.assert_array_equal(hsurf.read(tmp_path / "o.e57")[1]["red"], given["red"])
 
 
 def test_several_scans_round_trip_with_their_sensors(tmp_path):
