@@ -112,7 +112,7 @@ def test_float_colours_and_mixed_types_are_left_as_they_are(tmp_path):
     mixed = {**_eight_bit(), "blue": gen.integers(0, 65536, N).astype(np.uint16)}
     for attributes in (unit, mixed):
         for fmt in ("PLY", "PCD", "LAS"):
-            assert colours.for_format(fmt, attributes) is attributes, fmt
+            assert colours.for_format(fmt, attributes, N) is attributes, fmt
     hsurf.write(tmp_path / "u.ply", points, attributes=unit)
     _, got = hsurf.read(tmp_path / "u.ply")
     np.testing.assert_array_equal(got["red"], unit["red"])
@@ -131,14 +131,45 @@ def test_the_callers_attributes_are_not_modified(tmp_path):
 def test_packed_uint32_colours_and_formats_without_a_convention():
     channels = _eight_bit()
     packed = {"rgb": _packed(channels).view(np.uint32), "label": np.arange(N)}
-    unpacked = colours.for_format("PLY", packed)
+    unpacked = colours.for_format("PLY", packed, N)
     assert list(unpacked) == ["red", "green", "blue", "label"]
     for name, values in channels.items():
         np.testing.assert_array_equal(unpacked[name], values)
     for fmt in ("text table", "NumPy", "raw float32 scan"):
-        assert colours.for_format(fmt, packed) is packed
+        assert colours.for_format(fmt, packed, N) is packed
     both = {**channels, "rgb": packed["rgb"]}  # ambiguous: left for the writer as given
-    assert colours.for_format("PCD", both) is both and colours.for_format("PLY", both) is both
+    assert colours.for_format("PCD", both, N) is both and colours.for_format("PLY", both, N) is both
+
+
+def test_partial_or_mismatched_colours_are_left_for_the_writer_to_judge(tmp_path):
+    """A packed colour beside any separate channel is left as it is (which one would win is
+    not knowable); channels of the wrong length are not packed or stretched but reported by
+    the writer under their own name."""
+    channels = _eight_bit(alpha=True)
+    rgba = _packed(channels)
+    for beside in ({"alpha": channels["alpha"]}, {"red": channels["red"].astype(np.uint16)}):
+        for given in ({"rgba": rgba, **beside}, {**beside, "rgba": rgba}):
+            for fmt in ("PLY", "LAS", "PCD", "E57"):
+                assert colours.for_format(fmt, given, N) is given, (fmt, list(given))
+    short = {**_eight_bit(), "green": np.zeros(N - 1, np.uint8)}
+    one = {**_eight_bit(), "green": np.zeros(1, np.uint8)}
+    for given in (short, one):
+        for suffix in (".pcd", ".las", ".ply"):
+            with pytest.raises(hsurf.InputError, match="attribute 'green' must have 64 rows"):
+                hsurf.write(tmp_path / f"c{suffix}", _points(), attributes=given)
+    assert not list(tmp_path.iterdir())
+
+
+def test_big_endian_channels_convert_like_native_ones():
+    channels = {name: np.array([0, 257, 65535] * 2, ">u2") for name in ("red", "green", "blue")}
+    reduced = colours.for_format("PLY", channels, 6)
+    assert reduced["red"].dtype == np.uint8
+    np.testing.assert_array_equal(reduced["red"], [0, 1, 255] * 2)
+    packed = colours.for_format("PCD", channels, 6)
+    np.testing.assert_array_equal(packed["rgb"].view(np.uint32), [0, 0x010101, 0xFFFFFF] * 2)
+    swapped = {"rgb": packed["rgb"].astype(">f4")}
+    back = colours.for_format("LAS", swapped, 6)
+    np.testing.assert_array_equal(back["green"], [0, 257, 65535] * 2)
 
 
 def test_real_las_colours_survive_ply_and_pcd(tmp_path):

@@ -853,6 +853,35 @@ def test_structured_npy_fields(tmp_path):
         hsurf.read(tmp_path / "flat.npy")
 
 
+def test_structured_npy_odd_fields(tmp_path):
+    """Big-endian fields come back in native order (so colours convert as usual); a (0,)
+    field is left out; x, y, z must be one number each; nx, ny, nz of shape (2,) are not
+    normals but (N, 2) attributes."""
+    table = np.zeros(3, dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("red", ">u2"),
+                               ("green", ">u2"), ("blue", ">u2"), ("none", "f4", (0,))])
+    table["x"] = [1, 2, 3]
+    for name in ("red", "green", "blue"):
+        table[name] = [0, 257, 65535]
+    np.save(tmp_path / "big.npy", table)
+    points, attributes = hsurf.read(tmp_path / "big.npy")
+    np.testing.assert_array_equal(points[:, 0], [1, 2, 3])
+    assert list(attributes) == ["red", "green", "blue"]
+    assert attributes["red"].dtype == np.dtype("=u2")
+    hsurf.write(tmp_path / "big.ply", points, attributes=attributes)
+    np.testing.assert_array_equal(hsurf.read(tmp_path / "big.ply")[1]["red"],
+                                  np.array([0, 1, 255], np.uint8))
+    wide = np.zeros(3, dtype=[("x", "f8", (2,)), ("y", "f8"), ("z", "f8")])
+    np.save(tmp_path / "wide.npy", wide)
+    with pytest.raises(PointCloudFileError, match=r"wide.npy: fields x, y, z must hold one "
+                                                  r"real number each; x is \('<f8', \(2,\)\)"):
+        hsurf.read(tmp_path / "wide.npy")
+    pairs = np.zeros(3, dtype=[(c, "f8") for c in "xyz"] + [(c, "f4", (2,))
+                                                            for c in ("nx", "ny", "nz")])
+    np.save(tmp_path / "pairs.npy", pairs)
+    _, got = hsurf.read(tmp_path / "pairs.npy")
+    assert "normals" not in got and got["nx"].shape == (3, 2)
+
+
 def test_structured_npy_normals_are_float32(tmp_path):
     fields = [(c, "f8") for c in ("x", "y", "z", "nx", "ny", "nz")]
     table = np.zeros(3, dtype=fields)

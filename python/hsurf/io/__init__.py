@@ -158,7 +158,7 @@ def write(
             del attributes[NORMALS]
         else:
             raise InputError(f"attributes['normals'] must have shape {points.shape}")
-    attributes = colours.for_format(fmt.name, attributes)
+    attributes = colours.for_format(fmt.name, attributes, len(points))
     if fmt.name == "E57":
         e57.check_backend()
     with atomic_output(path) as tmp:

@@ -19,8 +19,9 @@ is lost:
   limits of 0..65535, and separate PCD fields rather than a packed colour (8 bits a channel).
 
 Floating-point channels are left alone (whether 1.0 or 255 means full intensity is not
-knowable), as is a file that carries both a packed and separate colours, and a LAS output
-written from a LAS source (its dimensions are copied as they are).
+knowable), as are a packed colour beside separate channels, channels that are not one value
+per point, and a LAS output written from a LAS source (its dimensions are copied as they
+are).
 """
 
 from __future__ import annotations
@@ -43,13 +44,16 @@ def _channels(attributes: Attributes) -> list[str] | None:
     return [*CHANNELS, ALPHA] if ALPHA in attributes else list(CHANNELS)
 
 
+def _is_unsigned(values: np.ndarray, size: int) -> bool:
+    """True for unsigned integers of `size` bytes, in either byte order."""
+    return values.dtype.kind == "u" and values.dtype.itemsize == size
+
+
 def _eight_bit(values: np.ndarray) -> np.ndarray | None:
     """`values` as uint8 when they are 8-bit: uint8, or uint16 multiples of 257; else None."""
-    if values.ndim != 1:
-        return None
-    if values.dtype == np.uint8:
+    if _is_unsigned(values, 1):
         return values
-    if values.dtype == np.uint16 and not np.any(values % _TO_16_BIT):
+    if _is_unsigned(values, 2) and not np.any(values % _TO_16_BIT):
         return (values // _TO_16_BIT).astype(np.uint8)
     return None
 
@@ -60,9 +64,9 @@ def _unpack(attributes: Attributes) -> dict[str, np.ndarray] | None:
     if len(names) != 1:
         return None
     packed = np.asarray(attributes[names[0]])
-    if packed.ndim != 1 or packed.dtype not in (np.float32, np.uint32, np.int32):
+    if packed.dtype.itemsize != 4 or packed.dtype.kind not in "fiu":
         return None
-    bits = packed.view(np.uint32)
+    bits = packed.astype(packed.dtype.newbyteorder("=")).view(np.uint32)
     channels = {name: ((bits >> shift) & 0xFF).astype(np.uint8)
                 for name, shift in zip(CHANNELS, (16, 8, 0), strict=True)}
     if names[0] == "rgba":
@@ -92,7 +96,7 @@ def _to_las(attributes: Attributes) -> Attributes:
         packed = [name for name in PACKED if name in attributes]
         attributes = _replace(attributes, packed, unpacked)
     channels = [np.asarray(attributes[name]) for name in CHANNELS]
-    if not all(values.ndim == 1 and values.dtype == np.uint8 for values in channels):
+    if not all(_is_unsigned(values, 1) for values in channels):
         return attributes
     stretched = {name: values.astype(np.uint16) * np.uint16(_TO_16_BIT)
                  for name, values in zip(CHANNELS, channels, strict=True)}
@@ -109,7 +113,7 @@ def _to_ply(attributes: Attributes) -> Attributes:
     reduced = {name: _eight_bit(np.asarray(attributes[name])) for name in names}
     if any(values is None for values in reduced.values()):
         return attributes
-    if all(np.asarray(attributes[name]).dtype == np.uint8 for name in names):
+    if all(_is_unsigned(np.asarray(attributes[name]), 1) for name in names):
         return attributes
     return {**attributes, **reduced}
 
@@ -133,12 +137,19 @@ def _to_pcd(attributes: Attributes) -> Attributes:
 _CONVERTERS = {"LAS": _to_las, "PLY": _to_ply, "E57": _to_ply, "PCD": _to_pcd}
 
 
-def for_format(format_name: str, attributes: Attributes) -> Attributes:
-    """`attributes` with their colours in the convention of `format_name` (a
-    :class:`hsurf.io.formats.Format` name), as the module docstring describes. Returns the
-    same dict when nothing changes, else a new one; the caller's dict is never modified."""
+def for_format(format_name: str, attributes: Attributes, count: int) -> Attributes:
+    """`attributes` of `count` points with their colours in the convention of `format_name`
+    (a :class:`hsurf.io.formats.Format` name), as the module docstring describes. Returns the
+    same dict when nothing changes, else a new one; the caller's dict is never modified.
+
+    Nothing changes unless every colour attribute is 1-D with `count` rows (the writer then
+    reports the one that is not), or when a packed colour stands beside any separate channel
+    (which would win is not knowable)."""
     convert = _CONVERTERS.get(format_name)
-    packed = any(name in attributes for name in PACKED)
-    if convert is None or (packed and _channels(attributes) is not None):
+    present = [name for name in (*CHANNELS, ALPHA, *PACKED) if name in attributes]
+    packed = [name for name in present if name in PACKED]
+    if convert is None or not present or (packed and len(packed) != len(present)):
+        return attributes
+    if not all(np.shape(attributes[name]) == (count,) for name in present):
         return attributes
     return convert(attributes)

@@ -3,7 +3,8 @@
 Reading: columns 3..5 of a plain array become ``"normals"`` when they are unit vectors (or the
 array has no rows), other columns ``column_<i>``; a structured array's fields nx, ny, nz
 become ``"normals"`` and its other numeric or bool fields attributes of the same name ((N,)
-or, for a field of shape (k,), (N, k); fields of other kinds, such as strings, are left out).
+or, for a field of shape (k,), (N, k), in native byte order; fields of other kinds, such as
+strings, are left out).
 Writing: (N, 3) float64, or (N, 6) float64 with the normals in columns 3..5 (other
 attributes are not written).
 """
@@ -18,6 +19,12 @@ from ..errors import PointCloudFileError
 from ._common import NORMALS, Attributes, normals_to_write, split_table
 
 
+def _scalar(data: np.ndarray, name: str) -> bool:
+    """True for a field of one real number per record."""
+    field = data.dtype[name]
+    return field.shape == () and field.kind in "biuf"
+
+
 def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attributes]:
     names = data.dtype.names or ()
     if data.ndim != 1 or not {"x", "y", "z"} <= set(names):
@@ -25,17 +32,25 @@ def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attribut
             f"{path}: a structured array needs shape (N,) and fields x, y, z; got shape "
             f"{data.shape} and fields {names}"
         )
+    odd = [k for k in "xyz" if not _scalar(data, k)]
+    if odd:
+        raise PointCloudFileError(
+            f"{path}: fields x, y, z must hold one real number each; "
+            + ", ".join(f"{k} is {data.dtype[k]}" for k in odd)
+        )
     points = np.column_stack([data[k].astype(np.float64) for k in "xyz"])
     attributes: Attributes = {}
     taken = {"x", "y", "z"}
-    if {"nx", "ny", "nz"} <= set(names):
+    if all(k in names and _scalar(data, k) for k in ("nx", "ny", "nz")):
         attributes[NORMALS] = np.column_stack([data[k] for k in ("nx", "ny", "nz")]).astype(
             np.float32)
         taken |= {"nx", "ny", "nz"}
     for name in names:
         field = data.dtype[name]
-        if name not in taken and field.base.kind in "biuf" and len(field.shape) <= 1:
-            attributes[name] = np.ascontiguousarray(data[name])
+        if (name not in taken and field.base.kind in "biuf" and len(field.shape) <= 1
+                and 0 not in field.shape):
+            values = np.ascontiguousarray(data[name])
+            attributes[name] = values.astype(values.dtype.newbyteorder("="))  # native order
     return points, attributes
 
 
