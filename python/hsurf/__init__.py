@@ -15,6 +15,7 @@ from .io import read, write
 from .orient import orient_normals
 from .pca import pca_normals
 from .smoothing import local_noise, smooth_normals
+from .trajectory import Trajectory
 
 __version__ = "0.1.0"
 
@@ -29,6 +30,7 @@ __all__ = [
     "ModelError",
     "PointCloudFileError",
     "RuntimeNotAvailable",
+    "Trajectory",
     "estimate_normals",
     "extract_patches",
     "local_noise",

@@ -78,6 +78,7 @@ from .engine import (
 from .errors import InputError, ModelError, PointCloudFileError, require
 from .io import las as las_io
 from .io.atomic import atomic_output, temporary_prefix
+from .trajectory import Trajectory
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
            "process_tiles"]
@@ -347,6 +348,9 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                          "support orient=None or 'viewpoint'")
     if orient not in (None, "none", "viewpoint"):
         raise InputError(f"orient must be None or 'viewpoint', not {orient!r}")
+    if isinstance(viewpoint, Trajectory):
+        raise InputError("distributed runs take a fixed viewpoint, not a Trajectory: orient "
+                         "by a trajectory file by file with hsurf.scene.process_las")
     vp = viewpoint_for(orient, viewpoint)
     return {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
 

@@ -13,6 +13,7 @@ import numpy as np
 from ._validation import as_points, as_viewpoint
 from .cloud import Cloud
 from .errors import InputError
+from .trajectory import Trajectory
 
 __all__ = ["orient_normals"]
 
@@ -30,6 +31,7 @@ def orient_normals(
     viewpoint: object = None,
     k: int = 16,
     threads: int | None = None,
+    times: object = None,
 ) -> np.ndarray:
     """Flips normals to a consistent orientation.
 
@@ -42,9 +44,12 @@ def orient_normals(
             ``1 - |n_i . n_j|``), each tree edge making ``n_i . n_j >= 0``; see Notes.
         viewpoint: for ``"viewpoint"``, the sensor position in the points' units: (3,) for
             all points (default: the origin), or (N, 3), one per point (e.g. each point's own
-            scanner in a file of several scans: an E57 file's ``_scan_origins[scan]``).
+            scanner in a file of several scans: an E57 file's ``_scan_origins[scan]``), or a
+            :class:`hsurf.Trajectory` with `times`: each point towards where a moving sensor
+            was at its time.
         k: neighbours per point for ``"mst"`` (the point itself not counted).
         threads: threads for the kNN search (default: all CPUs).
+        times: (N,) time of each point (e.g. LAS ``gps_time``), with a Trajectory only.
     Returns:
         (N, 3) float32: the input normals with flipped signs where needed (lengths kept).
 
@@ -63,7 +68,14 @@ def orient_normals(
     nrm = np.array(normals, dtype=np.float32)  # a copy: the result
     if nrm.shape != pts.shape:
         raise InputError(f"normals must have shape {pts.shape}, got {nrm.shape}")
+    if isinstance(viewpoint, Trajectory) != (times is not None):
+        raise InputError("times go with a Trajectory viewpoint, and a Trajectory needs times")
     if method == "viewpoint":
+        if isinstance(viewpoint, Trajectory):
+            stamps = np.asarray(times)
+            if stamps.shape != (len(pts),):
+                raise InputError(f"times must have shape ({len(pts)},), got {stamps.shape}")
+            viewpoint = viewpoint.positions_at(stamps)
         _orient_towards(pts, nrm, _viewpoints(viewpoint, len(pts)))
         return nrm
     if method == "mst":

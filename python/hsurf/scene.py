@@ -50,6 +50,7 @@ from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
 from .io import las as las_io
 from .io.atomic import atomic_output, no_folder, temporary_prefix
+from .trajectory import Trajectory
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
 
@@ -168,7 +169,10 @@ def process_las(
             default the origin, in file coordinates) or ``"mst"`` (see
             :func:`hsurf.orient.orient_normals`; it needs the whole scene in memory, about
             0.7 KB per point, and is refused when that exceeds the budget).
-        viewpoint: (3,) sensor position for ``orient="viewpoint"``.
+        viewpoint: (3,) sensor position for ``orient="viewpoint"``, or a
+            :class:`hsurf.Trajectory`: each normal faces where the sensor was at the point's
+            ``gps_time`` (the file needs a point format with GPS time, and its times must lie
+            within the trajectory's span: checked in the first pass, before any estimation).
         progress: optional ``progress(done, total)``: points whose normal is final.
         tile_size: side of square (x, y) tiles in file units (default: cut from the density).
         chunk_points: points per read/write chunk (default: from the budget).
@@ -191,7 +195,12 @@ def process_las(
     las_io.check_laz_backend(dst)
     if orient not in (None, "none", "viewpoint", "mst"):
         raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
-    vp = viewpoint_for(orient, viewpoint)
+    trajectory = viewpoint if isinstance(viewpoint, Trajectory) else None
+    vp: np.ndarray | Trajectory | None = trajectory
+    if trajectory is None:
+        vp = viewpoint_for(orient, viewpoint)
+    elif orient != "viewpoint":
+        raise InputError(f"a trajectory is only used by orient='viewpoint', not orient={orient!r}")
 
     budget = check_memory_budget(memory_budget_mb) * 2**20
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
@@ -200,6 +209,9 @@ def process_las(
     n = int(header.point_count)
     if n:
         _check_count(engine, n, src)
+    if trajectory is not None and "gps_time" not in header.point_format.dimension_names:
+        raise InputError(f"{src}: point format {header.point_format.id} has no gps_time, which "
+                         "orienting by a trajectory needs")
     if orient == "mst" and n * MST_BYTES_PER_POINT > budget:
         raise InputError(
             f"orient='mst' needs about {n * MST_BYTES_PER_POINT / 2**20:.0f} MiB for {n} points, "
@@ -221,7 +233,10 @@ def process_las(
             _write_las(laspy, src, dst, work / "normals.f32", 0, chunk_points, vp)
             return SceneSummary(0, 0, 0, time.perf_counter() - start_time)
         coords = work / "coords.f64"
-        bbox = _spill_coordinates(laspy, src, coords, chunk_points, n)
+        bbox, times = _spill_coordinates(laspy, src, coords, chunk_points, n,
+                                         trajectory is not None)
+        if trajectory is not None:
+            trajectory.check_covers(*times, str(src))
         tiling = _Tiling.build(
             bbox, n, lambda: (c[:, :2] for c in _read_coords(coords, n, chunk_points)),
             limit // 2, tile_size,
@@ -818,21 +833,26 @@ def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
 
 
 def _spill_coordinates(laspy: ModuleType, src: Path, coords: Path, chunk_points: int,
-                       n: int) -> np.ndarray:
-    """Writes scaled (N, 3) float64 coordinates to `coords`; returns the (6,) bounding box."""
+                       n: int, times: bool = False) -> tuple[np.ndarray, tuple[float, float]]:
+    """Writes scaled (N, 3) float64 coordinates to `coords`; returns the (6,) bounding box and,
+    with `times`, the first and last ``gps_time`` (else (0, 0))."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
+    span = [np.inf, -np.inf]
     count = 0
     with open(coords, "wb") as f:
         for chunk in _chunks(laspy, src, chunk_points):
             xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], axis=1)
             lo = np.minimum(lo, xyz.min(axis=0))
             hi = np.maximum(hi, xyz.max(axis=0))
+            if times:
+                stamps = np.asarray(chunk.gps_time)
+                span = [min(span[0], float(stamps.min())), max(span[1], float(stamps.max()))]
             xyz.tofile(f)
             count += len(xyz)
     if count != n:
         raise PointCloudFileError(f"{src}: the header says {n} points, the file holds {count}")
-    return np.concatenate([lo, hi])
+    return np.concatenate([lo, hi]), ((span[0], span[1]) if times else (0.0, 0.0))
 
 
 def _read_coords(path: Path, n: int, chunk_points: int) -> Iterator[np.ndarray]:
@@ -865,8 +885,9 @@ def _orient_file_mst(laspy: ModuleType, src: Path, normals_file: Path, n: int,
 
 
 def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,
-               chunk_points: int, viewpoint: np.ndarray | None) -> None:
-    """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions."""
+               chunk_points: int, viewpoint: np.ndarray | Trajectory | None) -> None:
+    """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions,
+    oriented towards `viewpoint` (a Trajectory: at each point's gps_time) when given."""
     from .orient import orient_normals
 
     header = _read_header(laspy, src)
@@ -886,8 +907,10 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 if viewpoint is not None:
                     xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
                                     np.asarray(chunk.z)], axis=1)
+                    times = (np.asarray(chunk.gps_time) if isinstance(viewpoint, Trajectory)
+                             else None)
                     normals = orient_normals(xyz, normals, method="viewpoint",
-                                             viewpoint=viewpoint)
+                                             viewpoint=viewpoint, times=times)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:
                     out.array[name] = chunk.array[name]

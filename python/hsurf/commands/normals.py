@@ -77,6 +77,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              ".bin scans, the VIEWPOINT of a .pcd file, each scan's position "
                              "in an E57 file); write "
                              "--viewpoint=-1,2,3 when X is negative")
+    parser.add_argument("--trajectory", type=Path, default=None, metavar="FILE",
+                        help="a moving sensor's trajectory (any point-cloud file hsurf reads: "
+                             "positions and a time column such as gps_time, time or t): each "
+                             "normal faces where the sensor was at the point's time (LAS "
+                             "gps_time); implies --orient viewpoint")
     parser.add_argument("--bin-columns", type=positive_int, default=4, metavar="N",
                         help="float32 values per point of a .bin input: 4 = KITTI/Velodyne "
                              "x y z intensity (default), 5 = nuScenes x y z intensity ring")
@@ -127,12 +132,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="where tasks spill points (default: inside the output folder)")
 
 
-def _check_viewpoint_used(method: str, viewpoint: object) -> None:
-    """InputError for a --viewpoint that the orientation `method` would ignore."""
+def _check_viewpoint_used(method: str, args: argparse.Namespace) -> None:
+    """InputError for a --viewpoint or --trajectory that the orientation `method` would
+    ignore, or for both at once."""
     from ..errors import InputError
 
-    if viewpoint is not None and method != "viewpoint":
-        raise InputError(f"--viewpoint is only used by --orient viewpoint, not --orient {method}")
+    for option, value in (("--viewpoint", args.viewpoint), ("--trajectory", args.trajectory)):
+        if value is not None and method != "viewpoint":
+            raise InputError(f"{option} is only used by --orient viewpoint, not --orient "
+                             f"{method}")
+    if args.viewpoint is not None and args.trajectory is not None:
+        raise InputError("--viewpoint and --trajectory both give the sensor position: give one")
+
+
+def _trajectory(args: argparse.Namespace):
+    """The --trajectory file read as a hsurf.Trajectory (None without the option)."""
+    from ..trajectory import Trajectory
+
+    return None if args.trajectory is None else Trajectory.read(args.trajectory)
 
 
 def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.ndarray | None]:
@@ -144,9 +161,15 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
         "_scan_origins" in attributes or "_viewpoint" in attributes)
     method = args.orient
     if method is None:
-        method = "viewpoint" if args.viewpoint is not None or lidar_bin or scans else "none"
+        given = args.viewpoint is not None or args.trajectory is not None
+        method = "viewpoint" if given or lidar_bin or scans else "none"
     viewpoint = args.viewpoint
-    _check_viewpoint_used(method, viewpoint)
+    _check_viewpoint_used(method, args)
+    if args.trajectory is not None:
+        from ..trajectory import point_times
+
+        times = point_times(attributes, str(args.input))
+        return method, _trajectory(args).positions_at(times)
     if method == "viewpoint" and viewpoint is None and "_scan_origins" in attributes:
         return method, np.asarray(attributes["_scan_origins"])[attributes["scan"]]
     if method == "viewpoint" and viewpoint is None:
@@ -274,9 +297,10 @@ def _las_orientation(args: argparse.Namespace, what: str) -> str:
     """The orientation method of a LAS run (LAS files state no sensor position)."""
     from ..errors import InputError
 
-    method = args.orient or ("viewpoint" if args.viewpoint is not None else "none")
-    _check_viewpoint_used(method, args.viewpoint)
-    if method == "viewpoint" and args.viewpoint is None:
+    given = args.viewpoint is not None or args.trajectory is not None
+    method = args.orient or ("viewpoint" if given else "none")
+    _check_viewpoint_used(method, args)
+    if method == "viewpoint" and not given:
         raise InputError(f"--orient viewpoint needs --viewpoint X,Y,Z for {what}")
     return method
 
@@ -289,6 +313,7 @@ def _run_las(args: argparse.Namespace) -> int:
     if not args.input.is_file():
         raise io.PointCloudFileError(f"{args.input}: no such file")
     method = _las_orientation(args, str(args.input))
+    trajectory = _trajectory(args)
     engine = _engine(args)
     show = not args.quiet and sys.stderr.isatty()
     start = time.perf_counter()
@@ -296,7 +321,8 @@ def _run_las(args: argparse.Namespace) -> int:
         summary = process_las(args.input, args.output, engine,
                               memory_budget_mb=args.memory_budget,
                               orient=None if method == "none" else method,
-                              viewpoint=args.viewpoint, progress=progress)
+                              viewpoint=args.viewpoint if trajectory is None else trajectory,
+                              progress=progress)
     seconds = time.perf_counter() - start
     if not args.quiet:
         print(f"{summary.points:,} points in {summary.tiles} tile(s), {seconds:.1f} s "
@@ -318,6 +344,9 @@ def _run_tiles(args: argparse.Namespace) -> int:
         raise InputError("--batch-size is not used for tiles; --memory-budget sizes batches")
     if args.output.suffix.lower() in (".las", ".laz") and not args.output.is_dir():
         raise InputError(f"{args.output}: with tiles, -o names the output folder")
+    if args.trajectory is not None:
+        raise InputError("--trajectory orients one file at a time (LAS to LAS, or any other "
+                         "input); tiles runs take --viewpoint")
     method = _las_orientation(args, "tiles")
     inputs = find_inputs(args.input)
     mode = args.mode

@@ -1,0 +1,185 @@
+"""Orientation towards a moving sensor: a trajectory interpolated at each point's time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hsurf
+from hsurf import cli
+from hsurf.errors import InputError, PointCloudFileError
+
+from conftest import shared_data
+
+laspy = pytest.importorskip("laspy")
+
+
+def _drive(t0: float, t1: float, samples: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """A sensor driving a curve 30 m above the scene: times and positions."""
+    times = np.linspace(t0, t1, samples)
+    s = (times - t0) / (t1 - t0)
+    return times, np.column_stack([s * 1000, 300 * np.sin(3 * s), 30 + 5 * s])
+
+
+def _expected_positions(times, samples_t, samples_p):
+    """Linear interpolation written out: the two samples around each time, weighted."""
+    i = np.clip(np.searchsorted(samples_t, times, side="right") - 1, 0, len(samples_t) - 2)
+    w = (times - samples_t[i]) / (samples_t[i + 1] - samples_t[i])
+    return samples_p[i] * (1 - w)[:, None] + samples_p[i + 1] * w[:, None]
+
+
+def test_positions_are_interpolated_between_samples():
+    times, positions = _drive(100.0, 200.0, samples=7)
+    shuffled = np.random.default_rng(0).permutation(7)
+    trajectory = hsurf.Trajectory(times[shuffled], positions[shuffled])  # sorted inside
+    query = np.random.default_rng(1).uniform(100, 200, 500)
+    query[:2] = [100.0, 200.0]  # both ends are inside the span
+    np.testing.assert_allclose(trajectory.positions_at(query),
+                               _expected_positions(query, times, positions), rtol=0, atol=1e-9)
+    assert trajectory.span == (100.0, 200.0)
+    assert "7 samples" in repr(trajectory)
+
+
+def test_bad_trajectories_and_times():
+    times, positions = _drive(0.0, 10.0)
+    cases = {
+        "at least 2 samples": (times[:1], positions[:1]),
+        r"must have shape \(50, 3\), got \(49, 3\)": (times, positions[1:]),
+        "finite": (np.where(np.arange(50) == 3, np.nan, times), positions),
+        "repeat a time .first: 0.0.": (np.r_[0.0, times[:-1]], positions),
+    }
+    for message, (t, p) in cases.items():
+        with pytest.raises(InputError, match=message):
+            hsurf.Trajectory(t, p)
+    trajectory = hsurf.Trajectory(times, positions)
+    with pytest.raises(InputError, match=r"times -1.0 .. 5.0 reach beyond the trajectory's "
+                                         r"0.0 .. 10.0"):
+        trajectory.positions_at([-1.0, 5.0])
+    with pytest.raises(InputError, match="1 point times are NaN"):
+        trajectory.positions_at([np.nan, 5.0])
+    with pytest.raises(InputError, match=r"times must have shape \(N,\)"):
+        trajectory.positions_at(np.zeros((2, 2)))
+
+
+def test_read_from_files(tmp_path):
+    times, positions = _drive(5.0, 9.0)
+    table = np.column_stack([positions, times])
+    np.savetxt(tmp_path / "named.csv", table, fmt="%.17g", delimiter=",", header="x,y,z,time",
+               comments="")
+    np.savetxt(tmp_path / "plain.txt", table, fmt="%.17g")
+    for name in ("named.csv", "plain.txt"):
+        trajectory = hsurf.Trajectory.read(tmp_path / name)
+        np.testing.assert_array_equal(trajectory.times, times)
+        np.testing.assert_array_equal(trajectory.positions, positions)
+    hsurf.write(tmp_path / "bare.xyz", positions)
+    with pytest.raises(PointCloudFileError, match="bare.xyz: a trajectory file needs x, y, z "
+                                                  "and a time column"):
+        hsurf.Trajectory.read(tmp_path / "bare.xyz")
+    (tmp_path / "one.txt").write_text("1 2 3 4\n")
+    with pytest.raises(PointCloudFileError, match="one.txt: a trajectory needs at least 2"):
+        hsurf.Trajectory.read(tmp_path / "one.txt")
+
+
+def test_orient_normals_faces_the_sensor_at_each_time():
+    gen = np.random.default_rng(2)
+    times, positions = _drive(0.0, 60.0)
+    trajectory = hsurf.Trajectory(times, positions)
+    n = 3000
+    stamps = gen.uniform(0, 60, n)
+    points = _expected_positions(stamps, times, positions) + gen.normal(size=(n, 3)) * 20
+    normals = gen.normal(size=(n, 3)).astype(np.float32)
+    out = hsurf.orient_normals(points, normals, viewpoint=trajectory, times=stamps)
+    sensor = _expected_positions(stamps, times, positions)
+    assert np.all(np.einsum("ij,ij->i", out, sensor - points) >= 0)
+    np.testing.assert_array_equal(np.abs(out), np.abs(normals))
+    fixed = hsurf.orient_normals(points, normals, viewpoint=positions[0])
+    assert np.mean(np.sign(fixed) != np.sign(out)) > 0.1  # the sensor's motion matters here
+    with pytest.raises(InputError, match="a Trajectory needs times"):
+        hsurf.orient_normals(points, normals, viewpoint=trajectory)
+    with pytest.raises(InputError, match="times go with a Trajectory"):
+        hsurf.orient_normals(points, normals, viewpoint=positions[0], times=stamps)
+    with pytest.raises(InputError, match=r"times must have shape \(3000,\)"):
+        hsurf.orient_normals(points, normals, viewpoint=trajectory, times=stamps[1:])
+
+
+def _trajectory_file(path, t0: float, t1: float):
+    times, positions = _drive(t0, t1)
+    positions = positions + [636000.0, 849000.0, 400.0]  # over simple.las
+    np.savetxt(path, np.column_stack([positions, times]), fmt="%.17g", header="x y z gps_time",
+               comments="")
+    return hsurf.Trajectory(times, positions)
+
+
+def _faces_the_sensor(out_path, trajectory) -> None:
+    points, attributes = hsurf.read(out_path)
+    sensor = trajectory.positions_at(attributes["gps_time"])
+    normals = attributes["normals"]
+    ok = np.isfinite(normals).all(axis=1)
+    assert ok.mean() > 0.99
+    assert np.all(np.einsum("ij,ij->i", normals[ok], sensor[ok] - points[ok]) >= 0)
+
+
+def test_cli_las_to_las_and_to_ply(tmp_path, pca_model_bytes, capsys):
+    src = shared_data("las", "simple.las")
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    trajectory = _trajectory_file(tmp_path / "sbet.txt", 245370.0, 249784.0)
+    common = ["--model", str(tmp_path / "m.onnx"), "--quiet", "--trajectory",
+              str(tmp_path / "sbet.txt")]
+    for output in ("out.las", "out.ply"):  # out of core, and in memory
+        assert cli.main(["normals", str(src), "-o", str(tmp_path / output), *common]) == 0
+        _faces_the_sensor(tmp_path / output, trajectory)
+    _, las = hsurf.read(tmp_path / "out.las")
+    _, ply = hsurf.read(tmp_path / "out.ply")
+    np.testing.assert_allclose(las["normals"], ply["normals"], atol=1e-5)
+
+
+def test_cli_trajectory_errors(tmp_path, pca_model_bytes, capsys):
+    src = shared_data("las", "simple.las")
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    _trajectory_file(tmp_path / "short.txt", 245400.0, 249000.0)  # does not cover the file
+    base = ["normals", str(src), "--model", str(tmp_path / "m.onnx"), "--quiet"]
+    cases = {
+        ("-o", "a.las", "--trajectory", "short.txt"):
+            "simple.las: times 245370.41706455982 .. 249783.16215837188 reach beyond",
+        ("-o", "b.ply", "--trajectory", "short.txt"): "the points: times",
+        ("-o", "c.las", "--trajectory", "short.txt", "--viewpoint", "1,2,3"):
+            "--viewpoint and --trajectory both give the sensor position",
+        ("-o", "d.las", "--trajectory", "short.txt", "--orient", "mst"):
+            "--trajectory is only used by --orient viewpoint, not --orient mst",
+        ("-o", "e.las", "--trajectory", "missing.txt"): "missing.txt: no such file",
+    }
+    for extra, message in cases.items():
+        argv = [*base, *[str(tmp_path / a) if a.endswith((".las", ".ply", ".txt")) else a
+                         for a in extra]]
+        assert cli.main(argv) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    hsurf.write(tmp_path / "in.xyz", hsurf.read(src)[0])
+    assert cli.main(["normals", str(tmp_path / "in.xyz"), "-o", str(tmp_path / "f.ply"),
+                     "--model", str(tmp_path / "m.onnx"), "--trajectory",
+                     str(tmp_path / "short.txt")]) == 2
+    assert "in.xyz has no time per point" in capsys.readouterr().err
+    folder = tmp_path / "tiles"
+    folder.mkdir()
+    (folder / "simple.las").write_bytes(src.read_bytes())
+    assert cli.main(["normals", str(folder), "-o", str(tmp_path / "tiles_out"), "--trajectory",
+                     str(tmp_path / "short.txt")]) == 2
+    assert "--trajectory orients one file at a time" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.xyz", "m.onnx", "short.txt",
+                                                          "tiles"]
+
+
+def test_process_las_needs_gps_time(tmp_path, pca_model_bytes):
+    from hsurf.scene import process_las
+
+    data = laspy.read(shared_data("las", "simple.las"))
+    plain = laspy.convert(data, point_format_id=2)  # no GPS time
+    plain.write(tmp_path / "plain.las")
+    engine = hsurf.Engine(pca_model_bytes(16), threads=1, memory_budget_mb=16)
+    trajectory = hsurf.Trajectory(*_drive(0.0, 1.0))
+    with pytest.raises(InputError, match="point format 2 has no gps_time"):
+        process_las(tmp_path / "plain.las", tmp_path / "o.las", engine, orient="viewpoint",
+                    viewpoint=trajectory)
+    with pytest.raises(InputError, match="a trajectory is only used by orient='viewpoint'"):
+        process_las(tmp_path / "plain.las", tmp_path / "o.las", engine, orient="mst",
+                    viewpoint=trajectory)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plain.las"]
