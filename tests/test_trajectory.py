@@ -158,14 +158,46 @@ def test_cli_trajectory_errors(tmp_path, pca_model_bytes, capsys):
                      "--model", str(tmp_path / "m.onnx"), "--trajectory",
                      str(tmp_path / "short.txt")]) == 2
     assert "in.xyz has no time per point" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.xyz", "m.onnx", "short.txt"]
+
+
+def test_tiles_face_the_sensor_resume_and_fail_by_file(tmp_path, pca_model_bytes, capsys):
+    """process_tiles with a trajectory (here through the CLI, on the local pool): every
+    normal faces the sensor at its time; a re-run skips the outputs, a new trajectory redoes
+    them; a file whose times the trajectory does not cover fails alone, with that message."""
+    from hsurf.distributed import process_tiles
+
     folder = tmp_path / "tiles"
     folder.mkdir()
-    (folder / "simple.las").write_bytes(src.read_bytes())
-    assert cli.main(["normals", str(folder), "-o", str(tmp_path / "tiles_out"), "--trajectory",
-                     str(tmp_path / "short.txt")]) == 2
-    assert "--trajectory orients one file at a time" in capsys.readouterr().err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.xyz", "m.onnx", "short.txt",
-                                                          "tiles"]
+    for name in ("simple.las", "autzen_trim.las"):
+        (folder / name).write_bytes(shared_data("las", name).read_bytes())
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    trajectory = _trajectory_file(tmp_path / "sbet.txt", 245370.0, 249784.0)
+    out = tmp_path / "out"
+    argv = ["normals", str(folder), "-o", str(out), "--model", str(tmp_path / "m.onnx"),
+            "--workers", "1", "--quiet", "--trajectory", str(tmp_path / "sbet.txt")]
+    assert cli.main(argv) == 0
+    for name in ("simple.las", "autzen_trim.las"):
+        _faces_the_sensor(out / name, trajectory)
+    again = process_tiles(folder, out, model=tmp_path / "m.onnx", workers=1,
+                          orient="viewpoint", viewpoint=trajectory)
+    assert len(again.skipped) == 2 and not again.done
+    autzen_only = hsurf.Trajectory(*_drive(245379.0, 245386.0))  # simple.las reaches beyond
+    third = process_tiles(folder, out, model=tmp_path / "m.onnx", workers=1,
+                          orient="viewpoint", viewpoint=autzen_only)
+    assert [r.input.name for r in third.done] == ["autzen_trim.las"]
+    (failure,) = third.failed
+    assert failure.input.name == "simple.las" and failure.attempts == 1
+    assert "simple.las: times 245370.41706455982 .. 249783.16215837188 reach beyond" in \
+        failure.error, failure.error
+    _faces_the_sensor(out / "autzen_trim.las", autzen_only)
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    laspy.convert(laspy.read(folder / "simple.las"), point_format_id=2).write(plain / "p.las")
+    with pytest.raises(InputError, match="1 input.s. have a point format without it: .*p.las"):
+        process_tiles(plain, tmp_path / "out2", model=tmp_path / "m.onnx", workers=1,
+                      orient="viewpoint", viewpoint=trajectory)
+    assert not (tmp_path / "out2").exists()
 
 
 def test_process_las_needs_gps_time(tmp_path, pca_model_bytes):

@@ -234,7 +234,11 @@ def process_tiles(
         progress: ``progress(done, total)`` in files (done, skipped or failed), on the client.
         orient: None or ``"viewpoint"`` (normals face `viewpoint`, default the origin);
             ``"mst"`` needs the whole scene at once and is refused.
-        viewpoint: (3,) sensor position in file coordinates.
+        viewpoint: (3,) sensor position in file coordinates, or a :class:`hsurf.Trajectory`
+            (each normal faces the sensor at the point's ``gps_time``; every input needs a
+            point format with GPS time, and a file whose times reach beyond the trajectory
+            fails, when its output is written, with that message; a new trajectory redoes the
+            outputs of a resumed run).
         split_points: files with more points are cut into about ``points / split_points``
             spatial cells processed as separate tasks.
         independent: process every file as a scene of its own (no halo from other files).
@@ -278,6 +282,11 @@ def process_tiles(
     files, failed = _build_index(paths)
     if files:
         _budget({"memory_budget_mb": float(memory_budget_mb)}, engine, files)
+    untimed = [f["path"] for f in files if not f["gps_time"]]
+    if isinstance(viewpoint, Trajectory) and untimed:
+        raise InputError(f"orienting by a trajectory needs each point's gps_time; "
+                         f"{len(untimed)} input(s) have a point format without it: "
+                         f"{', '.join(untimed[:3])}{' ...' if len(untimed) > 3 else ''}")
     out.mkdir(exist_ok=True)
     work = out / WORK_FOLDER
     for sub in ("done", "parts"):
@@ -302,6 +311,9 @@ def process_tiles(
         "scratch": str(scratch),
         "run": run_dir.name,
     }
+    if isinstance(viewpoint, Trajectory):  # read by the workers, from the shared folder
+        context["trajectory"] = str(run_dir / "trajectory.npy")
+        np.save(context["trajectory"], np.column_stack([viewpoint.times, viewpoint.positions]))
     context_path = run_dir / "context.json"
     _write_json(context_path, context)
     runner = _Orchestrator(context, str(context_path), retries, progress)
@@ -349,8 +361,11 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
     if orient not in (None, "none", "viewpoint"):
         raise InputError(f"orient must be None or 'viewpoint', not {orient!r}")
     if isinstance(viewpoint, Trajectory):
-        raise InputError("distributed runs take a fixed viewpoint, not a Trajectory: orient "
-                         "by a trajectory file by file with hsurf.scene.process_las")
+        if orient != "viewpoint":
+            raise InputError(f"a trajectory is only used by orient='viewpoint', not "
+                             f"orient={orient!r}")
+        digest = hashlib.sha256(viewpoint.times.tobytes() + viewpoint.positions.tobytes())
+        return {"mode": mode, "viewpoint": None, "trajectory": digest.hexdigest()}
     vp = viewpoint_for(orient, viewpoint)
     return {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
 
@@ -423,6 +438,7 @@ def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFail
                 lo, hi = np.asarray(header.mins, float), np.asarray(header.maxs, float)
                 scales = np.abs(np.asarray(header.scales, float))
                 record = int(header.point_format.size)
+                timed = "gps_time" in header.point_format.dimension_names
         except Exception as exc:  # noqa: BLE001 - any unreadable header is reported
             failed.append(TileFailure(path, f"cannot read the LAS header: {_describe(exc)}", 1))
             continue
@@ -433,7 +449,7 @@ def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFail
         tol = scales + 1e-9 * np.maximum(np.abs(lo), np.abs(hi))
         files.append({"path": str(path), "points": n, "offset": offset, "record": record,
                       "box": [float(v) for v in np.concatenate([lo - tol, hi + tol])],
-                      "stat": _stat(path)})
+                      "stat": _stat(path), "gps_time": timed})
         offset += n
     return files, failed
 
@@ -1104,9 +1120,20 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def _viewpoint(context: dict[str, Any]) -> np.ndarray | None:
+def _viewpoint(context: dict[str, Any]) -> np.ndarray | Trajectory | None:
+    """The run's fixed viewpoint, or its Trajectory (read once per process), or None."""
+    path = context.get("trajectory")
+    if path is not None:
+        if path not in _TRAJECTORIES:
+            table = np.load(path)
+            _TRAJECTORIES.clear()
+            _TRAJECTORIES[path] = Trajectory(table[:, 0], table[:, 1:])
+        return _TRAJECTORIES[path]
     vp = context["options"]["viewpoint"]
     return None if vp is None else np.asarray(vp, dtype=np.float64)
+
+
+_TRAJECTORIES: dict[str, Trajectory] = {}
 
 
 def _budget(context: dict[str, Any], engine: Engine, files: list[dict[str, Any]]

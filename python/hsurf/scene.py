@@ -907,8 +907,10 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 if viewpoint is not None:
                     xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
                                     np.asarray(chunk.z)], axis=1)
-                    times = (np.asarray(chunk.gps_time) if isinstance(viewpoint, Trajectory)
-                             else None)
+                    times = None
+                    if isinstance(viewpoint, Trajectory):
+                        times = np.asarray(chunk.gps_time)
+                        viewpoint.check_covers(float(times.min()), float(times.max()), str(src))
                     normals = orient_normals(xyz, normals, method="viewpoint",
                                              viewpoint=viewpoint, times=times)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)

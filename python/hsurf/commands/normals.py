@@ -344,10 +344,8 @@ def _run_tiles(args: argparse.Namespace) -> int:
         raise InputError("--batch-size is not used for tiles; --memory-budget sizes batches")
     if args.output.suffix.lower() in (".las", ".laz") and not args.output.is_dir():
         raise InputError(f"{args.output}: with tiles, -o names the output folder")
-    if args.trajectory is not None:
-        raise InputError("--trajectory orients one file at a time (LAS to LAS, or any other "
-                         "input); tiles runs take --viewpoint")
     method = _las_orientation(args, "tiles")
+    trajectory = _trajectory(args)
     inputs = find_inputs(args.input)
     mode = args.mode
     if mode == "fast":  # --fast with a model without a point head: per-point, with a note
@@ -374,7 +372,8 @@ def _run_tiles(args: argparse.Namespace) -> int:
             fast_coverage=args.fast_coverage, fast_smoothing=args.fast_smoothing,
             fast_smoothing_min=args.fast_smoothing_min, progress=progress,
             orient=None if method == "none" else method,
-            viewpoint=args.viewpoint, split_points=args.split_points or DEFAULT_SPLIT_POINTS,
+            viewpoint=args.viewpoint if trajectory is None else trajectory,
+            split_points=args.split_points or DEFAULT_SPLIT_POINTS,
             independent=args.independent, scratch_dir=args.scratch,
         )
     finally:
