@@ -265,14 +265,14 @@ def test_resume_redoes_outputs_that_new_options_or_a_new_neighbour_change(data, 
     assert not grown.skipped
 
 
-def test_retry_accounting():
+def test_retry_accounting(tmp_path):
     """`retries` extra attempts, no more, no fewer; a failure the backend retried itself
     reports every attempt, and a cell's error names the cell."""
     from hsurf.distributed import _Job, _Orchestrator
 
     def orchestrator(retries: int) -> _Orchestrator:
-        return _Orchestrator({"files": [{"path": "x.las"}]}, "", retries=retries,
-                             progress=None)
+        return _Orchestrator({"files": [{"path": "x.las"}], "output_dir": str(tmp_path)}, "",
+                             retries=retries, progress=None)
 
     once = orchestrator(retries=1)
     once._retry_or_fail(_Job("whole", 0, attempts=1), "boom", "")

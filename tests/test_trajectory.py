@@ -75,6 +75,11 @@ def test_read_from_files(tmp_path):
     with pytest.raises(PointCloudFileError, match="bare.xyz: a trajectory file needs x, y, z "
                                                   "and a time column"):
         hsurf.Trajectory.read(tmp_path / "bare.xyz")
+    wavy = positions + np.column_stack([np.zeros((50, 2)), np.sin(np.arange(50.0))])
+    np.savetxt(tmp_path / "time_first.txt", np.column_stack([times, wavy]), fmt="%.17g")
+    with pytest.raises(PointCloudFileError, match="time_first.txt: its first column increases "
+                                                  r"throughout .* is the time first"):
+        hsurf.Trajectory.read(tmp_path / "time_first.txt")
     (tmp_path / "one.txt").write_text("1 2 3 4\n")
     with pytest.raises(PointCloudFileError, match="one.txt: a trajectory needs at least 2"):
         hsurf.Trajectory.read(tmp_path / "one.txt")
@@ -141,7 +146,8 @@ def test_cli_trajectory_errors(tmp_path, pca_model_bytes, capsys):
     cases = {
         ("-o", "a.las", "--trajectory", "short.txt"):
             "simple.las: times 245370.41706455982 .. 249783.16215837188 reach beyond",
-        ("-o", "b.ply", "--trajectory", "short.txt"): "the points: times",
+        ("-o", "b.ply", "--trajectory", "short.txt"):
+            "simple.las: times 245370.41706455982 .. 249783.16215837188 reach beyond",
         ("-o", "c.las", "--trajectory", "short.txt", "--viewpoint", "1,2,3"):
             "--viewpoint and --trajectory both give the sensor position",
         ("-o", "d.las", "--trajectory", "short.txt", "--orient", "mst"):
@@ -190,6 +196,11 @@ def test_tiles_face_the_sensor_resume_and_fail_by_file(tmp_path, pca_model_bytes
     assert failure.input.name == "simple.las" and failure.attempts == 1
     assert "simple.las: times 245370.41706455982 .. 249783.16215837188 reach beyond" in \
         failure.error, failure.error
+    # Its output of the first run (under the other trajectory) is gone with its record.
+    assert "the output of an earlier run, made with other inputs or options, was removed" in \
+        failure.error
+    assert not (out / "simple.las").exists()
+    assert not (out / ".hsurf" / "done" / "simple.las.json").exists()
     _faces_the_sensor(out / "autzen_trim.las", autzen_only)
     plain = tmp_path / "plain"
     plain.mkdir()
@@ -198,6 +209,45 @@ def test_tiles_face_the_sensor_resume_and_fail_by_file(tmp_path, pca_model_bytes
         process_tiles(plain, tmp_path / "out2", model=tmp_path / "m.onnx", workers=1,
                       orient="viewpoint", viewpoint=trajectory)
     assert not (tmp_path / "out2").exists()
+
+
+def test_cells_of_a_split_file_outlive_a_trajectory_that_failed(tmp_path, pca_model_bytes):
+    """A split file's cells hold unoriented normals: after its last step failed against one
+    trajectory, a run with another assembles it from the same cells, without the model."""
+    from hsurf.distributed import process_tiles
+
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    src = shared_data("las", "autzen_trim.las")
+    out = tmp_path / "out"
+    options = {"model": tmp_path / "m.onnx", "workers": 1, "split_points": 30_000,
+               "orient": "viewpoint"}
+    short = hsurf.Trajectory(*_drive(245380.0, 245386.0))  # the file starts at 245379.4
+    first = process_tiles([src], out, viewpoint=short, **options)
+    assert [f.input.name for f in first.failed] == ["autzen_trim.las"]
+    assert "autzen_trim.las: times 245379.39843682514 .. 245385.91112104454" in \
+        first.failed[0].error
+    assert list((out / ".hsurf" / "parts" / "autzen_trim.las").glob("*.json"))
+    covering = hsurf.Trajectory(*_drive(245379.0, 245386.0))
+    second = process_tiles([src], out, viewpoint=covering, **options)
+    (result,) = second.done
+    assert result.cells >= 4 and result.model_loads == 0
+    _faces_the_sensor(out / "autzen_trim.las", covering)
+
+
+def test_nan_gps_time_is_refused_before_any_estimation(tmp_path, pca_model_bytes):
+    from hsurf.scene import process_las
+
+    data = laspy.read(shared_data("las", "simple.las"))
+    data.gps_time[[5, 700]] = np.nan
+    data.write(tmp_path / "nan.las")
+    calls = []
+    engine = hsurf.Engine(pca_model_bytes(16), threads=1, memory_budget_mb=16)
+    with pytest.raises(InputError, match="nan.las: 2 points have a NaN or infinite gps_time"):
+        process_las(tmp_path / "nan.las", tmp_path / "o.las", engine, orient="viewpoint",
+                    viewpoint=hsurf.Trajectory(*_drive(245000.0, 250000.0)),
+                    progress=lambda done, total: calls.append(done))
+    assert not calls  # no point was estimated
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nan.las"]
 
 
 def test_process_las_needs_gps_time(tmp_path, pca_model_bytes):

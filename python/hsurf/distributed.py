@@ -25,7 +25,10 @@ model's SHA-256, the options, the region gathered and the size and mtime of ever
 An output is done when its record matches the current inputs (no input changed, none added
 or removed that meets the region), the output's size matches and its header's point count
 equals the input's. A re-run skips done outputs; cells of split files are recorded the same
-way under ``.hsurf/parts/`` until their file's output is written.
+way under ``.hsurf/parts/`` until their file's output is written (without the orientation,
+which only the file's last step applies, so a new viewpoint or trajectory keeps them). A file
+that fails loses the output and record an earlier run made of it: no output in the folder
+disagrees with the latest run.
 
 **Retries.** On Dask, tasks are submitted with ``retries=`` (a worker that dies is replaced
 and its task rescheduled by Dask itself, up to ``distributed.scheduler.allowed-failures``). The
@@ -43,6 +46,7 @@ folder, which workers must reach anyway.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import hashlib
 import json
@@ -480,6 +484,19 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) and data.get("format") == _FORMAT else None
 
 
+def _remove_earlier_output(out: Path, name: str) -> bool:
+    """Removes the output that an earlier run made (it has a done record) of a file that
+    failed in this run, and its record: no output left in the folder disagrees with the
+    latest run. True when there was one."""
+    record = _done_path(out, name)
+    if not record.exists():
+        return False
+    for path in (out / name, record):
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+    return True
+
+
 def _done_path(out: Path, name: str) -> Path:
     return out / WORK_FOLDER / "done" / f"{name}.json"
 
@@ -498,6 +515,17 @@ def _fingerprint(context: dict[str, Any], f: dict[str, Any],
             "fast_smoothing_fit": DEFAULT_FAST_SMOOTHING_FIT,  # the workers' Engine default
             "fast_smoothing_min": context["engine"].get("fast_smoothing_min", 0),
             "independent": context["independent"], "cells": cells}
+
+
+def _part_fingerprint(context: dict[str, Any], f: dict[str, Any],
+                      cells: list[int]) -> dict[str, Any]:
+    """A cell's fingerprint: the file's, less the orientation (a cell holds its normals
+    unoriented; the file's last step orients them), so a new viewpoint or trajectory keeps
+    the cells."""
+    fingerprint = _fingerprint(context, f, cells)
+    fingerprint["options"] = {key: value for key, value in context["options"].items()
+                              if key not in ("viewpoint", "trajectory")}
+    return fingerprint
 
 
 def _record_valid(record: dict[str, Any] | None, expect: dict[str, Any],
@@ -548,7 +576,7 @@ def _output_valid(context: dict[str, Any], f: dict[str, Any], cells: list[int] |
 def _part_valid(context: dict[str, Any], f: dict[str, Any], cells: list[int], part: int) -> bool:
     folder = _parts_folder(Path(context["output_dir"]), Path(f["path"]).name)
     record = _read_json(folder / f"{part}.json")
-    expect = dict(_fingerprint(context, f, cells), part=part)
+    expect = dict(_part_fingerprint(context, f, cells), part=part)
     if not _record_valid(record, expect, context):
         return False
     try:
@@ -713,6 +741,9 @@ class _Orchestrator:
         state.failed = True
         where = f"cell {job.part}: " if job.kind == "part" else ""
         path = Path(self.files[job.file]["path"])
+        if _remove_earlier_output(Path(self.context["output_dir"]), path.name):
+            error += " (the output of an earlier run, made with other inputs or options, was "
+            error += "removed)"
         self.failed[str(path)] = TileFailure(path, where + error, attempts, trace)
         self._report()
 
@@ -1092,7 +1123,8 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
     work = _task_folder(context, name)
     try:
         solved = _solve(unit, engine, work)
-        fingerprint = _fingerprint(context, unit.info, cells)
+        fingerprint = (_fingerprint(context, unit.info, cells) if part is None
+                       else _part_fingerprint(context, unit.info, cells))
         record = dict(fingerprint, regions=[[float(v) for v in solved["region"]]],
                       read=solved["read"], worker=_worker_name(), seconds=0.0)
         laspy = scene._import_laspy()

@@ -845,8 +845,12 @@ def _spill_coordinates(laspy: ModuleType, src: Path, coords: Path, chunk_points:
             xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], axis=1)
             lo = np.minimum(lo, xyz.min(axis=0))
             hi = np.maximum(hi, xyz.max(axis=0))
-            if times:
+            if times and len(chunk):
                 stamps = np.asarray(chunk.gps_time)
+                if not np.isfinite(stamps).all():
+                    raise InputError(f"{src}: {int((~np.isfinite(stamps)).sum())} points have "
+                                     "a NaN or infinite gps_time, which a trajectory cannot "
+                                     "place")
                 span = [min(span[0], float(stamps.min())), max(span[1], float(stamps.max()))]
             xyz.tofile(f)
             count += len(xyz)
@@ -907,12 +911,10 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 if viewpoint is not None:
                     xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
                                     np.asarray(chunk.z)], axis=1)
-                    times = None
-                    if isinstance(viewpoint, Trajectory):
-                        times = np.asarray(chunk.gps_time)
-                        viewpoint.check_covers(float(times.min()), float(times.max()), str(src))
-                    normals = orient_normals(xyz, normals, method="viewpoint",
-                                             viewpoint=viewpoint, times=times)
+                    here = viewpoint
+                    if isinstance(viewpoint, Trajectory):  # the sensor at each point's time
+                        here = viewpoint.positions_at(np.asarray(chunk.gps_time), str(src))
+                    normals = orient_normals(xyz, normals, method="viewpoint", viewpoint=here)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:
                     out.array[name] = chunk.array[name]

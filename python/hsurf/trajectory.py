@@ -1,7 +1,8 @@
 """A moving sensor's positions over time, so that each point of a mobile scan can be oriented
 towards where the sensor was when it measured the point.
 
-A mobile mapping system records its trajectory (an SBET or a text export of it: time, x, y, z);
+A mobile mapping system records its trajectory (an SBET; hsurf reads an export of it as a
+point table of x, y, z and time);
 its LAS files give each point's ``gps_time``. :meth:`Trajectory.positions_at` interpolates the
 sensor position linearly between the two trajectory samples around each time, so that
 ``orient_normals(points, normals, viewpoint=trajectory, times=gps_time)`` faces every normal
@@ -82,6 +83,12 @@ class Trajectory:
                     f"{', '.join(TIME_NAMES)}, or the only other column); it has "
                     f"{', '.join(columns) or 'none'}") from None
             times = np.asarray(attributes[columns[0]], dtype=np.float64)
+            first = points[:, 0]
+            if len(first) > 2 and np.all(np.diff(first) > 0) and np.any(np.diff(times) <= 0):
+                raise PointCloudFileError(
+                    f"{path}: its first column increases throughout and its last does not: "
+                    "is the time first (t x y z)? hsurf takes x y z t without a header; "
+                    "name the columns in a header line (e.g. time,x,y,z)") from None
         try:
             return cls(times, points)
         except InputError as exc:
@@ -101,15 +108,17 @@ class Trajectory:
                 f"{first!r} .. {last!r}; the positions would be guesses (check that both use "
                 "the same time base, GPS week seconds or adjusted standard GPS time)")
 
-    def positions_at(self, times: object) -> np.ndarray:
-        """(N, 3) float64 sensor positions at the (N,) `times`, interpolated linearly."""
+    def positions_at(self, times: object, what: str = "the points") -> np.ndarray:
+        """(N, 3) float64 sensor positions at the (N,) `times`, interpolated linearly;
+        errors name `what` (the file the times come from)."""
         t = np.asarray(times, dtype=np.float64)
         if t.ndim != 1:
             raise InputError(f"times must have shape (N,), got {t.shape}")
         if not np.isfinite(t).all():
-            raise InputError(f"{int((~np.isfinite(t)).sum())} point times are NaN or infinite")
+            raise InputError(f"{what}: {int((~np.isfinite(t)).sum())} point times are NaN or "
+                             "infinite")
         if t.size:
-            self.check_covers(float(t.min()), float(t.max()), "the points")
+            self.check_covers(float(t.min()), float(t.max()), what)
         return np.column_stack([np.interp(t, self.times, self.positions[:, axis])
                                 for axis in range(3)])
 

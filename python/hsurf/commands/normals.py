@@ -169,7 +169,7 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
         from ..trajectory import point_times
 
         times = point_times(attributes, str(args.input))
-        return method, _trajectory(args).positions_at(times)
+        return method, _trajectory(args).positions_at(times, str(args.input))
     if method == "viewpoint" and viewpoint is None and "_scan_origins" in attributes:
         return method, np.asarray(attributes["_scan_origins"])[attributes["scan"]]
     if method == "viewpoint" and viewpoint is None:
