@@ -92,6 +92,47 @@ def test_one_viewpoint_per_point():
         orient_normals(pts, truth, viewpoint=scanners)
 
 
+def test_up_points_every_normal_upwards():
+    pts, truth = noisy_sphere(500, seed=5)
+    flipped = random_flips(truth)
+    flipped[3] = np.nan
+    out = orient_normals(pts, flipped, method="up")
+    ok = np.isfinite(out).all(axis=1)
+    assert np.all(out[ok, 2] >= 0) and np.isnan(out[3]).all()
+    np.testing.assert_array_equal(np.abs(out[ok]), np.abs(flipped[ok]))
+    with pytest.raises(hsurf.InputError, match="viewpoint is only used by method='viewpoint'"):
+        orient_normals(pts, flipped, method="up", viewpoint=(0, 0, 1))
+
+
+def test_up_in_every_path(tmp_path, pca_model_bytes):
+    """--orient up / orient="up": in memory, LAS to LAS out of core, and tiles."""
+    pytest.importorskip("laspy")
+    from hsurf import cli
+    from hsurf.distributed import process_tiles
+    from hsurf.scene import process_las
+
+    src = shared_data("las", "simple.las")
+    model = tmp_path / "m.onnx"
+    model.write_bytes(pca_model_bytes(16))
+    folder = tmp_path / "tiles"
+    folder.mkdir()
+    (folder / "simple.las").write_bytes(src.read_bytes())
+    assert cli.main(["normals", str(src), "-o", str(tmp_path / "mem.ply"), "--orient", "up",
+                     "--model", str(model), "--quiet"]) == 0
+    engine = hsurf.Engine(model, threads=1, memory_budget_mb=16)
+    process_las(src, tmp_path / "out.las", engine, orient="up")
+    process_tiles(folder, tmp_path / "tiles_out", model=model, workers=1, orient="up")
+    results = [hsurf.read(path)[1]["normals"] for path in
+               (tmp_path / "mem.ply", tmp_path / "out.las", tmp_path / "tiles_out" / "simple.las")]
+    for normals in results:
+        ok = np.isfinite(normals).all(axis=1)
+        assert ok.mean() > 0.99 and np.all(normals[ok, 2] >= 0)
+    np.testing.assert_allclose(results[1], results[0], atol=1e-5)
+    np.testing.assert_allclose(results[2], results[1], atol=1e-5)
+    with pytest.raises(hsurf.InputError, match="not orient='up'"):
+        process_tiles(folder, tmp_path / "x", model=model, orient="up", viewpoint=(0, 0, 1))
+
+
 def test_bad_arguments_are_input_errors():
     pts, normals = noisy_sphere(100)
     for bad in ((np.nan, 0, 0), (0, 0, np.inf)):  # NaN would flip nothing, silently

@@ -236,7 +236,8 @@ def process_tiles(
             (fast when the model has a point head), as in :class:`Engine`.
         retries: extra attempts for a task that fails.
         progress: ``progress(done, total)`` in files (done, skipped or failed), on the client.
-        orient: None or ``"viewpoint"`` (normals face `viewpoint`, default the origin);
+        orient: None, ``"viewpoint"`` (normals face `viewpoint`, default the origin) or
+            ``"up"`` (n_z >= 0);
             ``"mst"`` needs the whole scene at once and is refused.
         viewpoint: (3,) sensor position in file coordinates, or a :class:`hsurf.Trajectory`
             (each normal faces the sensor at the point's ``gps_time``; every input needs a
@@ -362,8 +363,12 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
     if orient == "mst":
         raise InputError("orient='mst' needs the whole scene at once; distributed runs "
                          "support orient=None or 'viewpoint'")
-    if orient not in (None, "none", "viewpoint"):
-        raise InputError(f"orient must be None or 'viewpoint', not {orient!r}")
+    if orient not in (None, "none", "viewpoint", "up"):
+        raise InputError(f"orient must be None, 'viewpoint' or 'up', not {orient!r}")
+    if orient == "up":
+        if viewpoint is not None:
+            raise InputError("viewpoint is only used by orient='viewpoint', not orient='up'")
+        return {"mode": mode, "viewpoint": None, "up": True}
     if isinstance(viewpoint, Trajectory):
         if orient != "viewpoint":
             raise InputError(f"a trajectory is only used by orient='viewpoint', not "
@@ -524,7 +529,7 @@ def _part_fingerprint(context: dict[str, Any], f: dict[str, Any],
     the cells."""
     fingerprint = _fingerprint(context, f, cells)
     fingerprint["options"] = {key: value for key, value in context["options"].items()
-                              if key not in ("viewpoint", "trajectory")}
+                              if key not in ("viewpoint", "trajectory", "up")}
     return fingerprint
 
 
@@ -1152,8 +1157,11 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def _viewpoint(context: dict[str, Any]) -> np.ndarray | Trajectory | None:
-    """The run's fixed viewpoint, or its Trajectory (read once per process), or None."""
+def _viewpoint(context: dict[str, Any]) -> np.ndarray | Trajectory | str | None:
+    """The run's fixed viewpoint, its Trajectory (read once per process), scene.UP, or
+    None."""
+    if context["options"].get("up"):
+        return scene.UP
     path = context.get("trajectory")
     if path is not None:
         if path not in _TRAJECTORIES:

@@ -42,6 +42,9 @@ def orient_normals(
             ``dot(n_i, viewpoint - p_i) >= 0``. ``"mst"``: signs propagate over the minimum
             spanning tree of the symmetric kNN graph (k neighbours per point, edge weight
             ``1 - |n_i . n_j|``), each tree edge making ``n_i . n_j >= 0``; see Notes.
+            ``"up"``: each normal is flipped to point upwards, ``n_z >= 0`` (airborne scans,
+            as PDAL's ``filters.normal`` does with ``always_up``; a horizontal normal keeps
+            its sign).
         viewpoint: for ``"viewpoint"``, the sensor position in the points' units: (3,) for
             all points (default: the origin), or (N, 3), one per point (e.g. each point's own
             scanner in a file of several scans: an E57 file's ``_scan_origins[scan]``), or a
@@ -85,7 +88,12 @@ def orient_normals(
             raise InputError(f"k must be a positive integer, not {k!r}")
         _orient_mst(pts, nrm, int(k), threads)
         return nrm
-    raise InputError(f"method must be 'viewpoint' or 'mst', not {method!r}")
+    if method == "up":
+        if viewpoint is not None:
+            raise InputError("viewpoint is only used by method='viewpoint'")
+        nrm[nrm[:, 2] < 0] *= -1
+        return nrm
+    raise InputError(f"method must be 'viewpoint', 'mst' or 'up', not {method!r}")
 
 
 def _viewpoints(viewpoint: object, n: int) -> np.ndarray:

@@ -60,6 +60,9 @@ NORMAL_DIMENSIONS = ("NormalX", "NormalY", "NormalZ")
 #: Working memory per point of a tile's cloud: float64 coordinates and indices as gathered,
 #: the sorted copies, the native float32 copy and KD-tree, results. Measured, then rounded up.
 TILE_BYTES_PER_POINT = 200
+#: The orientation of ``orient="up"`` where a viewpoint would be (n_z >= 0).
+UP = "up"
+
 #: Memory per point of ``orient="mst"``, which runs on the whole scene at once (measured).
 MST_BYTES_PER_POINT = 700
 
@@ -166,7 +169,7 @@ def process_las(
         memory_budget_mb: peak working memory (MiB) beyond the interpreter and libraries,
             whatever the number of points (except ``orient="mst"``, see below).
         orient: None (normals as estimated), ``"viewpoint"`` (each normal faces `viewpoint`,
-            default the origin, in file coordinates) or ``"mst"`` (see
+            default the origin, in file coordinates), ``"up"`` (n_z >= 0) or ``"mst"`` (see
             :func:`hsurf.orient.orient_normals`; it needs the whole scene in memory, about
             0.7 KB per point, and is refused when that exceeds the budget).
         viewpoint: (3,) sensor position for ``orient="viewpoint"``, or a
@@ -193,12 +196,12 @@ def process_las(
     if not folder.is_dir():
         raise no_folder(dst, folder)
     las_io.check_laz_backend(dst)
-    if orient not in (None, "none", "viewpoint", "mst"):
-        raise InputError(f"orient must be None, 'viewpoint' or 'mst', not {orient!r}")
+    if orient not in (None, "none", "viewpoint", "mst", "up"):
+        raise InputError(f"orient must be None, 'viewpoint', 'mst' or 'up', not {orient!r}")
     trajectory = viewpoint if isinstance(viewpoint, Trajectory) else None
-    vp: np.ndarray | Trajectory | None = trajectory
+    vp: np.ndarray | Trajectory | str | None = trajectory
     if trajectory is None:
-        vp = viewpoint_for(orient, viewpoint)
+        vp = UP if orient == "up" and viewpoint is None else viewpoint_for(orient, viewpoint)
     elif orient != "viewpoint":
         raise InputError(f"a trajectory is only used by orient='viewpoint', not orient={orient!r}")
 
@@ -889,9 +892,10 @@ def _orient_file_mst(laspy: ModuleType, src: Path, normals_file: Path, n: int,
 
 
 def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,
-               chunk_points: int, viewpoint: np.ndarray | Trajectory | None) -> None:
+               chunk_points: int, viewpoint: np.ndarray | Trajectory | str | None) -> None:
     """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions,
-    oriented towards `viewpoint` (a Trajectory: at each point's gps_time) when given."""
+    oriented towards `viewpoint` (a Trajectory: at each point's gps_time; :data:`UP`:
+    upwards) when given."""
     from .orient import orient_normals
 
     header = _read_header(laspy, src)
@@ -908,7 +912,10 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
             for chunk in _chunks(laspy, src, chunk_points):
                 m = len(chunk)
                 normals = _read_normals(nf, done, m)
-                if viewpoint is not None:
+                if isinstance(viewpoint, str):  # UP
+                    normals = normals.copy()
+                    normals[normals[:, 2] < 0] *= -1
+                elif viewpoint is not None:
                     xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
                                     np.asarray(chunk.z)], axis=1)
                     here = viewpoint

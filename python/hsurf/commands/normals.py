@@ -24,7 +24,7 @@ from ._argtypes import non_negative_int, positive_float, positive_int
 NAME = "normals"
 HELP = "estimate normals of a point-cloud file"
 
-ORIENTATIONS = ("none", "viewpoint", "mst")
+ORIENTATIONS = ("none", "viewpoint", "mst", "up")
 
 
 def _viewpoint(text: str) -> np.ndarray:
@@ -66,8 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "batch. LAS/LAZ to LAS/LAZ runs out of core in spatial tiles "
                              "within it, whatever the file size")
     parser.add_argument("--orient", choices=ORIENTATIONS, default=None,
-                        help="orient the normals: towards a viewpoint, or consistently over a "
-                             "minimum spanning tree (Hoppe 1992). Default: 'viewpoint' when "
+                        help="orient the normals: towards a viewpoint, consistently over a "
+                             "minimum spanning tree (Hoppe 1992), or upwards (n_z >= 0, for "
+                             "airborne scans). Default: 'viewpoint' when "
                              "--viewpoint is given or the input is a LiDAR .bin scan (4 or 5 "
                              "columns; the sensor is at the origin) or an E57 file whose "
                              "scans have poses (each point towards its own scanner), else "
