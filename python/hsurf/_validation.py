@@ -7,6 +7,7 @@ import os
 import numpy as np
 
 from .errors import InputError
+from .trajectory import Trajectory
 
 #: Most threads any call accepts (the native core refuses more, see cpp/include/hsurf/parallel.hpp).
 MAX_THREADS = 1024
@@ -139,11 +140,14 @@ def as_viewpoint(viewpoint: object) -> np.ndarray:
     return vp
 
 
-def viewpoint_for(orient: str | None, viewpoint: object) -> np.ndarray | None:
-    """The (3,) float64 `viewpoint` (default the origin) for ``orient="viewpoint"``, else None;
-    InputError for a viewpoint given with another `orient` (it would be ignored)."""
+def viewpoint_for(orient: str | None, viewpoint: object) -> np.ndarray | Trajectory | None:
+    """The (3,) float64 `viewpoint` (default the origin), or the :class:`Trajectory` given, for
+    ``orient="viewpoint"``, else None; InputError for a viewpoint given with another `orient`
+    (it would be ignored)."""
+    if isinstance(viewpoint, Trajectory) and orient != "viewpoint":
+        raise InputError(f"a trajectory is only used by orient='viewpoint', not orient={orient!r}")
     if orient == "viewpoint":
-        return as_viewpoint(viewpoint)
+        return viewpoint if isinstance(viewpoint, Trajectory) else as_viewpoint(viewpoint)
     if viewpoint is not None:
         raise InputError(f"viewpoint is only used by orient='viewpoint', not orient={orient!r}")
     return None

@@ -365,18 +365,14 @@ def _check_options(mode: str, retries: int, threads: int, budget: float, orient:
                          "support orient=None or 'viewpoint'")
     if orient not in (None, "none", "viewpoint", "up"):
         raise InputError(f"orient must be None, 'viewpoint' or 'up', not {orient!r}")
-    if orient == "up":
-        if viewpoint is not None:
-            raise InputError("viewpoint is only used by orient='viewpoint', not orient='up'")
-        return {"mode": mode, "viewpoint": None, "up": True}
-    if isinstance(viewpoint, Trajectory):
-        if orient != "viewpoint":
-            raise InputError(f"a trajectory is only used by orient='viewpoint', not "
-                             f"orient={orient!r}")
-        digest = hashlib.sha256(viewpoint.times.tobytes() + viewpoint.positions.tobytes())
-        return {"mode": mode, "viewpoint": None, "trajectory": digest.hexdigest()}
     vp = viewpoint_for(orient, viewpoint)
-    return {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
+    if isinstance(vp, Trajectory):
+        digest = hashlib.sha256(vp.times.tobytes() + vp.positions.tobytes())
+        return {"mode": mode, "viewpoint": None, "trajectory": digest.hexdigest()}
+    options = {"mode": mode, "viewpoint": None if vp is None else [float(v) for v in vp]}
+    if orient == "up":
+        options["up"] = True
+    return options
 
 
 def _check_names(paths: list[Path], out: Path) -> None:

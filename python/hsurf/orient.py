@@ -91,9 +91,14 @@ def orient_normals(
     if method == "up":
         if viewpoint is not None:
             raise InputError("viewpoint is only used by method='viewpoint'")
-        nrm[nrm[:, 2] < 0] *= -1
+        face_up(nrm)
         return nrm
     raise InputError(f"method must be 'viewpoint', 'mst' or 'up', not {method!r}")
+
+
+def face_up(normals: np.ndarray) -> None:
+    """In place: flips the rows of (N, 3) `normals` whose z is negative (NaN rows stay)."""
+    normals[normals[:, 2] < 0] *= -1
 
 
 def _viewpoints(viewpoint: object, n: int) -> np.ndarray:

@@ -198,12 +198,10 @@ def process_las(
     las_io.check_laz_backend(dst)
     if orient not in (None, "none", "viewpoint", "mst", "up"):
         raise InputError(f"orient must be None, 'viewpoint', 'mst' or 'up', not {orient!r}")
-    trajectory = viewpoint if isinstance(viewpoint, Trajectory) else None
-    vp: np.ndarray | Trajectory | str | None = trajectory
-    if trajectory is None:
-        vp = UP if orient == "up" and viewpoint is None else viewpoint_for(orient, viewpoint)
-    elif orient != "viewpoint":
-        raise InputError(f"a trajectory is only used by orient='viewpoint', not orient={orient!r}")
+    vp: np.ndarray | Trajectory | str | None = viewpoint_for(orient, viewpoint)
+    trajectory = vp if isinstance(vp, Trajectory) else None
+    if orient == "up":
+        vp = UP
 
     budget = check_memory_budget(memory_budget_mb) * 2**20
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
@@ -896,7 +894,7 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
     """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions,
     oriented towards `viewpoint` (a Trajectory: at each point's gps_time; :data:`UP`:
     upwards) when given."""
-    from .orient import orient_normals
+    from .orient import face_up, orient_normals
 
     header = _read_header(laspy, src)
     evlrs = header.evlrs if header.version.minor >= 4 and header.evlrs else None
@@ -913,8 +911,7 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 m = len(chunk)
                 normals = _read_normals(nf, done, m)
                 if isinstance(viewpoint, str):  # UP
-                    normals = normals.copy()
-                    normals[normals[:, 2] < 0] *= -1
+                    face_up(normals)
                 elif viewpoint is not None:
                     xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
                                     np.asarray(chunk.z)], axis=1)

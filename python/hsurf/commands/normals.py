@@ -146,11 +146,12 @@ def _check_viewpoint_used(method: str, args: argparse.Namespace) -> None:
         raise InputError("--viewpoint and --trajectory both give the sensor position: give one")
 
 
-def _trajectory(args: argparse.Namespace):
-    """The --trajectory file read as a hsurf.Trajectory (None without the option)."""
+def _sensor(args: argparse.Namespace):
+    """The sensor the options give: the --trajectory file read as a hsurf.Trajectory, else
+    the --viewpoint (None without either)."""
     from ..trajectory import Trajectory
 
-    return None if args.trajectory is None else Trajectory.read(args.trajectory)
+    return args.viewpoint if args.trajectory is None else Trajectory.read(args.trajectory)
 
 
 def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.ndarray | None]:
@@ -170,7 +171,7 @@ def _orientation(args: argparse.Namespace, attributes: dict) -> tuple[str, np.nd
         from ..trajectory import point_times
 
         times = point_times(attributes, str(args.input))
-        return method, _trajectory(args).positions_at(times, str(args.input))
+        return method, _sensor(args).positions_at(times, str(args.input))
     if method == "viewpoint" and viewpoint is None and "_scan_origins" in attributes:
         return method, np.asarray(attributes["_scan_origins"])[attributes["scan"]]
     if method == "viewpoint" and viewpoint is None:
@@ -223,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
     if _is_tiles_run(args):
         return _run_tiles(args)
     args.input = args.input[0]
-    io.check_output(args.output, normals=True)
+    output_format = io.check_output(args.output, normals=True)
     las = (".las", ".laz")
     if args.input.suffix.lower() in las and args.output.suffix.lower() in las:
         return _run_las(args)
@@ -231,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
     method, viewpoint = _orientation(args, attributes)
     engine = _engine(args)
     finite = np.isfinite(points).all(axis=1)
-    if args.output.suffix.lower() in (*las, ".e57") and not finite.all():
+    if output_format.finite_only and not finite.all():
         raise InputError(
             f"{args.input}: {int((~finite).sum())} points have NaN or infinite coordinates, "
             f"which {args.output.suffix} cannot store; write .ply, .pcd, .xyz or .npy instead"
@@ -314,7 +315,7 @@ def _run_las(args: argparse.Namespace) -> int:
     if not args.input.is_file():
         raise io.PointCloudFileError(f"{args.input}: no such file")
     method = _las_orientation(args, str(args.input))
-    trajectory = _trajectory(args)
+    sensor = _sensor(args)
     engine = _engine(args)
     show = not args.quiet and sys.stderr.isatty()
     start = time.perf_counter()
@@ -322,8 +323,7 @@ def _run_las(args: argparse.Namespace) -> int:
         summary = process_las(args.input, args.output, engine,
                               memory_budget_mb=args.memory_budget,
                               orient=None if method == "none" else method,
-                              viewpoint=args.viewpoint if trajectory is None else trajectory,
-                              progress=progress)
+                              viewpoint=sensor, progress=progress)
     seconds = time.perf_counter() - start
     if not args.quiet:
         print(f"{summary.points:,} points in {summary.tiles} tile(s), {seconds:.1f} s "
@@ -346,7 +346,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
     if args.output.suffix.lower() in (".las", ".laz") and not args.output.is_dir():
         raise InputError(f"{args.output}: with tiles, -o names the output folder")
     method = _las_orientation(args, "tiles")
-    trajectory = _trajectory(args)
+    sensor = _sensor(args)
     inputs = find_inputs(args.input)
     mode = args.mode
     if mode == "fast":  # --fast with a model without a point head: per-point, with a note
@@ -373,8 +373,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
             fast_coverage=args.fast_coverage, fast_smoothing=args.fast_smoothing,
             fast_smoothing_min=args.fast_smoothing_min, progress=progress,
             orient=None if method == "none" else method,
-            viewpoint=args.viewpoint if trajectory is None else trajectory,
-            split_points=args.split_points or DEFAULT_SPLIT_POINTS,
+            viewpoint=sensor, split_points=args.split_points or DEFAULT_SPLIT_POINTS,
             independent=args.independent, scratch_dir=args.scratch,
         )
     finally:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, PointCloudFileError
-from . import colours, e57, las
+from . import colours
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
 from .atomic import atomic_output, check_destination
 from .formats import FORMATS, Format, format_for
@@ -100,9 +100,8 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "
             ".ply, .las/.laz, .pcd, .e57, .xyz or .npy"
         )
-    las.check_laz_backend(path)
-    if fmt.name == "E57":
-        e57.check_backend()
+    if fmt.check_writer is not None:
+        fmt.check_writer(path)
     return fmt
 
 
@@ -159,8 +158,6 @@ def write(
         else:
             raise InputError(f"attributes['normals'] must have shape {points.shape}")
     attributes = colours.for_format(fmt.name, attributes, len(points))
-    if fmt.name == "E57":
-        e57.check_backend()
     with atomic_output(path) as tmp:
         try:
             fmt.writer(tmp, points, normals, attributes, **options)  # type: ignore[misc]

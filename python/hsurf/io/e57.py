@@ -73,8 +73,9 @@ def _libe57() -> Any:
     return libe57
 
 
-def check_backend() -> None:
-    """MissingDependencyError, before any work, when pye57 is not installed."""
+def check_backend(path: Path | None = None) -> None:
+    """MissingDependencyError, before any work, when pye57 is not installed (`path`: the
+    file to be written, for :class:`hsurf.io.formats.Format`'s check)."""
     _libe57()
 
 

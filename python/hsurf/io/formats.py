@@ -24,15 +24,22 @@ class Format:
     stores_normals: bool = True
     read_options: tuple[str, ...] = ()
     write_options: tuple[str, ...] = ()
+    #: Whether the format cannot store NaN or infinite coordinates.
+    finite_only: bool = False
+    #: Checks before any work that an output of this path can be written (an optional
+    #: package, a codec); raises MissingDependencyError.
+    check_writer: Callable[[Path], None] | None = None
 
 
 FORMATS = (
     Format("text table", (".xyz", ".txt", ".pts", ".csv"), text.read_xyz, text.write_xyz),
     Format("PLY", (".ply",), ply.read_ply, ply.write_ply, write_options=("ascii",)),
-    Format("LAS", (".las", ".laz"), las.read_las, las.write_las, write_options=("compress",)),
+    Format("LAS", (".las", ".laz"), las.read_las, las.write_las, write_options=("compress",),
+           finite_only=True, check_writer=las.check_laz_backend),
     Format("PCD", (".pcd",), pcd.read_pcd, pcd.write_pcd, write_options=("encoding",)),
     Format("NumPy", (".npy",), numpy_files.read_npy, numpy_files.write_npy),
-    Format("E57", (".e57",), e57.read_e57, e57.write_e57),
+    Format("E57", (".e57",), e57.read_e57, e57.write_e57, finite_only=True,
+           check_writer=e57.check_backend),
     Format("raw float32 scan", (".bin",), velodyne.read_bin, velodyne.write_bin,
            stores_normals=False, read_options=("columns",)),
 )
