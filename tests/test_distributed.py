@@ -308,6 +308,24 @@ def test_a_tile_that_always_fails_is_reported_and_the_others_complete(data, clie
     assert_equals_reference(data, out, TILES)
 
 
+def test_a_folder_in_the_way_of_an_output_fails_that_file_before_any_work(data, tmp_path):
+    """A folder where a file's output goes fails that file on the client, with no task run
+    for it (its points still serve as its neighbours' halo); the other files complete."""
+    out = tmp_path / "out"
+    (out / "simple.las" / "keep").mkdir(parents=True)
+    summary = process_tiles(data.tiles, out, model=data.model, workers=1,
+                            memory_budget_mb=BUDGET)
+    (failure,) = summary.failed
+    assert failure.input.name == "simple.las" and failure.attempts == 1
+    assert "simple.las: is a folder, not a file name" in failure.error and not failure.traceback
+    assert sorted(r.input.name for r in summary.done) == TILES
+    assert (out / "simple.las" / "keep").is_dir()  # left as it was
+    for name, mask in zip(TILES, data.masks, strict=True):  # simple.las's points in halos
+        angle = angle_deg(normals_of(laspy.read(out / name)),
+                          data.reference[: data.n_autzen][mask])
+        assert np.mean(angle >= 0.01) < 1e-3, name
+
+
 def test_a_neighbour_that_cannot_be_read_fails_the_tiles_that_need_it(data, tmp_path):
     """Its halo points would be missing: the tile fails naming it, tiles far away complete."""
     import shutil
@@ -398,21 +416,26 @@ def test_local_pool_splits_one_huge_file_survives_a_killed_process(data, tmp_pat
 
 
 def test_a_split_file_resumes_from_its_finished_cells(data, tmp_path):
-    """A run that stops after a split file's cells (here its output cannot be written: a
-    folder stands in its place) keeps their records; the re-run only assembles the output
-    from them, without the model, and gives the same normals as an uninterrupted run."""
-    autzen = shared_data("las", "autzen_trim.las")
+    """A run that stops after a split file's cells (here Ctrl-C once simple.las is done: one
+    worker runs the cells, then simple.las, then the split file's last step) keeps their
+    records; the re-run only assembles the output from them, without the model, and gives
+    the same normals as an uninterrupted run."""
+    folder = tmp_path / "in"  # one folder: the inputs are taken in name order
+    folder.mkdir()
+    for source in (shared_data("las", "autzen_trim.las"), data.tiles / "simple.las"):
+        (folder / source.name).write_bytes(source.read_bytes())
     out = tmp_path / "out"
-    (out / "autzen_trim.las").mkdir(parents=True)
-    inputs = [autzen, data.tiles / "simple.las"]
-    first = process_tiles(inputs, out, model=data.model, workers=1, memory_budget_mb=BUDGET,
-                          split_points=30_000, retries=0)
-    assert [f.input.name for f in first.failed] == ["autzen_trim.las"]
-    assert "Is a directory" in first.failed[0].error
-    assert [r.input.name for r in first.done] == ["simple.las"]
+    inputs = [folder / "autzen_trim.las", folder / "simple.las"]
+
+    def interrupt(done: int, total: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        process_tiles(inputs, out, model=data.model, workers=1, memory_budget_mb=BUDGET,
+                      split_points=30_000, retries=0, progress=interrupt)
+    assert (out / "simple.las").is_file() and not (out / "autzen_trim.las").exists()
     cells = sorted(p.name for p in (out / WORK_FOLDER / "parts" / "autzen_trim.las").iterdir())
     assert len(cells) >= 8 and len(cells) % 2 == 0  # k.bin and k.json for each cell
-    (out / "autzen_trim.las").rmdir()
     again = process_tiles(inputs, out, model=data.model, workers=1, memory_budget_mb=BUDGET,
                           split_points=30_000, retries=0)
     assert again.ok and [p.name for p in again.skipped] == ["simple.las"]

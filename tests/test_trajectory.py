@@ -211,26 +211,37 @@ def test_tiles_face_the_sensor_resume_and_fail_by_file(tmp_path, pca_model_bytes
     assert not (tmp_path / "out2").exists()
 
 
-def test_cells_of_a_split_file_outlive_a_trajectory_that_failed(tmp_path, pca_model_bytes):
-    """A split file's cells hold unoriented normals: after its last step failed against one
-    trajectory, a run with another assembles it from the same cells, without the model."""
+def test_split_file_fails_before_estimation_and_keeps_its_cells(tmp_path, pca_model_bytes):
+    """Each cell checks its points' times against the trajectory as its task reads them, so
+    a file beyond the span fails before that cell's estimation, and its cells still queued
+    are not run. Cells hold unoriented normals: a run with another trajectory keeps the
+    cells that are done (their records untouched), and a covering one completes the file."""
     from hsurf.distributed import process_tiles
 
     (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
     src = shared_data("las", "autzen_trim.las")
     out = tmp_path / "out"
+    parts = out / ".hsurf" / "parts" / "autzen_trim.las"
     options = {"model": tmp_path / "m.onnx", "workers": 1, "split_points": 30_000,
                "orient": "viewpoint"}
-    short = hsurf.Trajectory(*_drive(245380.0, 245386.0))  # the file starts at 245379.4
-    first = process_tiles([src], out, viewpoint=short, **options)
-    assert [f.input.name for f in first.failed] == ["autzen_trim.las"]
-    assert "autzen_trim.las: times 245379.39843682514 .. 245385.91112104454" in \
-        first.failed[0].error
-    assert list((out / ".hsurf" / "parts" / "autzen_trim.las").glob("*.json"))
+    times, positions = _drive(245380.0, 245386.0)  # the file starts at 245379.4
+    first = process_tiles([src], out, viewpoint=hsurf.Trajectory(times, positions), **options)
+    (failure,) = first.failed
+    assert failure.input.name == "autzen_trim.las" and failure.attempts == 1
+    assert failure.error.startswith("cell ") and "reach beyond the trajectory's" in \
+        failure.error, failure.error
+    assert "_gather" in failure.traceback and "_write_las" not in failure.traceback
+    records = {p.name: p.stat().st_mtime_ns for p in parts.glob("*.json")}
+    assert records  # the cells before the failing one
+    shifted = hsurf.Trajectory(times, positions + 1.0)  # another trajectory, the same span
+    second = process_tiles([src], out, viewpoint=shifted, **options)
+    assert [f.error for f in second.failed] == [failure.error]
+    for name, stamp in records.items():  # reused, not estimated again
+        assert (parts / name).stat().st_mtime_ns == stamp
     covering = hsurf.Trajectory(*_drive(245379.0, 245386.0))
-    second = process_tiles([src], out, viewpoint=covering, **options)
-    (result,) = second.done
-    assert result.cells >= 4 and result.model_loads == 0
+    third = process_tiles([src], out, viewpoint=covering, **options)
+    (result,) = third.done
+    assert result.cells >= 4 and len(records) < result.cells  # queued cells were skipped
     _faces_the_sensor(out / "autzen_trim.las", covering)
 
 

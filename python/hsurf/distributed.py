@@ -242,7 +242,7 @@ def process_tiles(
         viewpoint: (3,) sensor position in file coordinates, or a :class:`hsurf.Trajectory`
             (each normal faces the sensor at the point's ``gps_time``; every input needs a
             point format with GPS time, and a file whose times reach beyond the trajectory
-            fails, when its output is written, with that message; a new trajectory redoes the
+            fails, before its estimation, with that message; a new trajectory redoes the
             outputs of a resumed run).
         split_points: files with more points are cut into about ``points / split_points``
             spatial cells processed as separate tasks.
@@ -676,10 +676,17 @@ class _Orchestrator:
             self.progress(len(self.done) + len(self.skipped) + len(self.failed), self.total)
 
     def plan(self) -> None:
+        out = Path(self.context["output_dir"])
         for i, f in enumerate(self.files):
             cells = _cells(f, self.context["split_points"])
             self.state[i].cells = cells
-            if _output_valid(self.context, f, cells):
+            dst = out / Path(f["path"]).name
+            if dst.is_dir():  # its output could not replace it: fail it before any work
+                self.state[i].failed = True
+                self.failed[f["path"]] = TileFailure(
+                    Path(f["path"]), f"{dst}: is a folder, not a file name; move it away", 1)
+                self._report()
+            elif _output_valid(self.context, f, cells):
                 self.skipped.append(Path(f["path"]))
                 self._report()
             elif cells is None:
@@ -698,8 +705,12 @@ class _Orchestrator:
             while self.queue or running:
                 while self.queue and len(running) < backend.capacity:
                     job = self.queue.popleft()
+                    if self.state[job.file].failed:  # a cell of the file failed already
+                        continue
                     job.attempts += 1
                     running[backend.submit(self.context_path, job)] = job
+                if not running:
+                    continue
                 broken = False
                 for fut in backend.wait(list(running)):
                     broken |= self._collect(backend, fut, running.pop(fut))
@@ -1239,6 +1250,10 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
     """Spills the scene's points inside the (x, y) `box` (and the unit's core) into per-tile
     files of a fresh :class:`scene._Tiling`; checks counts and header bounds of files read."""
     laspy = scene._import_laspy()
+    trajectory = _viewpoint(unit.context)
+    if not isinstance(trajectory, Trajectory):
+        trajectory = None
+    span = [np.inf, -np.inf]  # of the core points' gps_time
     folder.mkdir(exist_ok=True)
     spill = folder / "gathered.bin"
     read: dict[str, list[int]] = {}
@@ -1273,6 +1288,12 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
                         is_core = unit.is_core(xyz, idx)
                         core += int(is_core.sum())
                         keep |= is_core
+                        if trajectory is not None and is_core.any():
+                            stamps = np.asarray(chunk.gps_time)[is_core]
+                            if not np.isfinite(stamps).all():
+                                trajectory.check_times(stamps, str(path))  # names the NaN
+                            span = [min(span[0], float(stamps.min())),
+                                    max(span[1], float(stamps.max()))]
                     if keep.any():
                         records = np.empty(int(keep.sum()), dtype=scene._RECORD)
                         records["xyz"], records["idx"] = xyz[keep], idx[keep]
@@ -1283,6 +1304,9 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
                 if done != f["points"]:
                     raise PointCloudFileError(f"{path}: the header says {f['points']} points, "
                                               f"the file holds {done}")
+                if i == unit.file and trajectory is not None and span[0] <= span[1]:
+                    # Before any estimation, not when the output is written.
+                    trajectory.check_covers(*span, str(path))
             except (PointCloudFileError, *las_io.read_errors(laspy)) as exc:
                 if i == unit.file:
                     raise

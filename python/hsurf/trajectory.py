@@ -108,17 +108,22 @@ class Trajectory:
                 f"{first!r} .. {last!r}; the positions would be guesses (check that both use "
                 "the same time base, GPS week seconds or adjusted standard GPS time)")
 
+    def check_times(self, times: np.ndarray, what: str) -> None:
+        """InputError unless every one of the (N,) `times` of `what` is finite and within
+        the span."""
+        if not np.isfinite(times).all():
+            raise InputError(f"{what}: {int((~np.isfinite(times)).sum())} point times are NaN "
+                             "or infinite")
+        if times.size:
+            self.check_covers(float(times.min()), float(times.max()), what)
+
     def positions_at(self, times: object, what: str = "the points") -> np.ndarray:
         """(N, 3) float64 sensor positions at the (N,) `times`, interpolated linearly;
         errors name `what` (the file the times come from)."""
         t = np.asarray(times, dtype=np.float64)
         if t.ndim != 1:
             raise InputError(f"times must have shape (N,), got {t.shape}")
-        if not np.isfinite(t).all():
-            raise InputError(f"{what}: {int((~np.isfinite(t)).sum())} point times are NaN or "
-                             "infinite")
-        if t.size:
-            self.check_covers(float(t.min()), float(t.max()), what)
+        self.check_times(t, what)
         return np.column_stack([np.interp(t, self.times, self.positions[:, axis])
                                 for axis in range(3)])
 
