@@ -13,7 +13,7 @@ import hsurf
 from hsurf import cli
 from hsurf.errors import InputError, MissingDependencyError, PointCloudFileError
 
-from conftest import noisy_sphere
+from conftest import noisy_sphere, shared_data
 
 pye57 = pytest.importorskip("pye57", reason="E57 support needs pye57 (pip install 'hsurf[e57]')")
 Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
@@ -55,9 +55,10 @@ def _new_file(path, scans: bool = True):
 
 
 def _add_scan(image, prototype: dict, columns: dict[str, np.ndarray], translation=None,
-              rotation=None, colour_limits=None):
+              rotation=None, colour_limits=None, intensity_limits=None):
     """One scan of the given prototype nodes and column values; a pose when `translation` or
-    `rotation` (w, x, y, z) is given, ``colorLimits`` (minimum, maximum) when asked."""
+    `rotation` (w, x, y, z) is given, ``colorLimits`` and ``intensityLimits`` (minimum,
+    maximum) when asked."""
     scan = libe57.StructureNode(image)
     image.root()["data3D"].append(scan)
     scan.set("guid", libe57.StringNode(image, "{scan}"))
@@ -77,6 +78,11 @@ def _add_scan(image, prototype: dict, columns: dict[str, np.ndarray], translatio
             limits.set(f"{colour}Minimum", libe57.IntegerNode(image, colour_limits[0]))
             limits.set(f"{colour}Maximum", libe57.IntegerNode(image, colour_limits[1]))
         scan.set("colorLimits", limits)
+    if intensity_limits is not None:
+        limits = libe57.StructureNode(image)
+        for end, value in zip(("Minimum", "Maximum"), intensity_limits, strict=True):
+            limits.set(f"intensity{end}", libe57.FloatNode(image, float(value)))
+        scan.set("intensityLimits", limits)
     nodes = libe57.StructureNode(image)
     for name, node in prototype.items():
         nodes.set(name, node)
@@ -234,6 +240,83 @@ def test_colour_depths_follow_the_limits_and_agree_across_scans(tmp_path):
     np.testing.assert_array_equal(eight["green"], [0, 200, 255])  # beyond the limit: saturated
 
 
+def _intensity_file(path, scans) -> None:
+    """Scans of 4 points each: (prototype node maker, values, intensityLimits or None)."""
+    image = _new_file(path)
+    for node, values, limits in scans:
+        prototype = {axis: libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_DOUBLE)
+                     for axis in ("cartesianX", "cartesianY", "cartesianZ")}
+        prototype["intensity"] = node(image)
+        columns = {axis: np.arange(4.0) + k for k, axis in
+                   enumerate(("cartesianX", "cartesianY", "cartesianZ"))}
+        columns["intensity"] = values
+        _add_scan(image, prototype, columns, intensity_limits=limits)
+    image.close()
+
+
+def test_intensity_follows_its_limits_into_las_and_e57(tmp_path):
+    """Intensity keeps its values and its limits (intensityLimits, else an integer field's
+    declared range); scans of different limits are put on 0..1 before they merge. LAS
+    output normalises it over the limits to 16 bits, as LAS stores intensity; E57 output
+    states the limits again; a LAS intensity through E57 comes back unchanged."""
+    laspy = pytest.importorskip("laspy")
+
+    def single(image):
+        return libe57.FloatNode(image, 0.0, libe57.FloatPrecision.E57_SINGLE, 0.0, 2.0)
+
+    def eleven_bits(image):
+        return libe57.IntegerNode(image, 0, 0, 2047)
+
+    unit = np.array([0.0, 0.5, 1.0, 0.25], np.float32)
+    counts = np.array([0, 2047, 1024, 512], np.longlong)
+    _intensity_file(tmp_path / "mixed.e57", [(single, unit * 2, (0.0, 2.0)),
+                                             (eleven_bits, counts, None)])
+    points, attributes = hsurf.read(tmp_path / "mixed.e57")
+    np.testing.assert_array_equal(attributes["_intensity_limits"], [0.0, 1.0])
+    expected = np.concatenate([unit, counts / 2047])
+    np.testing.assert_allclose(attributes["intensity"], expected, rtol=1e-6)
+    hsurf.write(tmp_path / "mixed.las", points, attributes=attributes)
+    las = laspy.read(tmp_path / "mixed.las")
+    assert "intensity_extra" not in las.point_format.dimension_names
+    np.testing.assert_array_equal(las.intensity, np.round(expected * 65535).astype(np.uint16))
+    hsurf.write(tmp_path / "again.e57", points, attributes=attributes)
+    _, again = hsurf.read(tmp_path / "again.e57")
+    np.testing.assert_array_equal(again["_intensity_limits"], [0.0, 1.0])
+    np.testing.assert_allclose(again["intensity"], expected, rtol=1e-6)
+
+    # One 11-bit scan: its own values, limits from the declared range; LAS x 65535 / 2047.
+    _intensity_file(tmp_path / "eleven.e57", [(eleven_bits, counts, None)])
+    points, eleven = hsurf.read(tmp_path / "eleven.e57")
+    np.testing.assert_array_equal(eleven["intensity"], counts)
+    np.testing.assert_array_equal(eleven["_intensity_limits"], [0, 2047])
+    hsurf.write(tmp_path / "eleven.las", points, attributes=eleven)
+    np.testing.assert_array_equal(laspy.read(tmp_path / "eleven.las").intensity,
+                                  np.round(counts * (65535 / 2047)).astype(np.uint16))
+
+    # Limits unknown in one scan: merged as stored, no limits, LAS keeps the floats aside.
+    _intensity_file(tmp_path / "unknown.e57", [(single, unit * 2, (0.0, 2.0)),
+                                               (single, unit, None)])
+    points, unknown = hsurf.read(tmp_path / "unknown.e57")
+    assert "_intensity_limits" not in unknown
+    np.testing.assert_array_equal(unknown["intensity"], np.concatenate([unit * 2, unit]))
+    hsurf.write(tmp_path / "unknown.las", points, attributes=unknown)
+    las = laspy.read(tmp_path / "unknown.las")
+    np.testing.assert_array_equal(las["intensity_extra"], np.concatenate([unit * 2, unit]))
+
+    # A LAS file's 16-bit intensity: 0..65535 stated in E57, and back to LAS unchanged.
+    source = laspy.read(shared_data("las", "simple.las"))
+    xyz = np.column_stack([source.x, source.y, source.z])
+    hsurf.write(tmp_path / "simple.e57", xyz, attributes={"intensity": source.intensity})
+    xyz_back, from_las = hsurf.read(tmp_path / "simple.e57")
+    np.testing.assert_array_equal(from_las["_intensity_limits"], [0, 65535])
+    hsurf.write(tmp_path / "simple.las", xyz_back, attributes=from_las)
+    np.testing.assert_array_equal(laspy.read(tmp_path / "simple.las").intensity,
+                                  source.intensity)
+    with pytest.raises(InputError, match="_intensity_limits.*none < full"):
+        hsurf.write(tmp_path / "bad.las", xyz, attributes={"intensity": source.intensity,
+                                                            "_intensity_limits": [5, 5]})
+
+
 def test_full_disk_is_a_one_line_error_and_leaves_nothing(tmp_path, pca_model_bytes):
     """A file size limit stands in for a full disk; libE57 meets it in a write or at close."""
     import resource
@@ -288,7 +371,9 @@ def test_round_trip_of_normals_and_fields(tmp_path):
     back, got = hsurf.read(tmp_path / "w.e57")
     np.testing.assert_array_equal(back, points)
     np.testing.assert_array_equal(got["normals"], normals)
-    assert set(got) == {"normals", "intensity", "red", "green", "blue"}  # no sensor given
+    # No sensor given; float intensity within 0..1 is stated as limited to 0..1.
+    assert set(got) == {"normals", "intensity", "red", "green", "blue", "_intensity_limits"}
+    np.testing.assert_array_equal(got["_intensity_limits"], [0.0, 1.0])
     for name in ("intensity", "red", "green", "blue"):
         assert got[name].dtype == attributes[name].dtype, name
         np.testing.assert_array_equal(got[name], attributes[name], err_msg=name)

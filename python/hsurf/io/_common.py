@@ -10,12 +10,14 @@ Attribute conventions (every reader and writer follows them):
 - Names with a leading underscore are reserved metadata, not per-point arrays: ``"_las"`` (a
   :class:`hsurf.io.las.LasSource`), ``"_viewpoint"`` ((3,) float64 sensor position stated by
   the file), ``"_scan_origins"`` ((S, 3) float64 scanner positions of an E57 file of several
-  scans, indexed by its per-point ``"scan"``), ``"_pcd_viewpoint"`` and ``"_pcd_size"`` (PCD
-  header values).
+  scans, indexed by its per-point ``"scan"``), ``"_intensity_limits"`` ((2,) float64: the
+  ``intensity`` values meaning none and full return strength, from an E57 file),
+  ``"_pcd_viewpoint"`` and ``"_pcd_size"`` (PCD header values).
 """
 
 from __future__ import annotations
 
+import math
 import struct
 import tokenize
 from collections.abc import Iterator
@@ -37,9 +39,29 @@ Attributes = dict[str, Any]
 
 NORMALS = "normals"
 VIEWPOINT = "_viewpoint"
+#: (2,) float64: the `intensity` values that mean none and full return strength (E57's
+#: ``intensityLimits``); LAS output normalises intensity over them to 0..65535.
+INTENSITY_LIMITS = "_intensity_limits"
 
 #: Tolerance on |n| - 1 for table columns 3..5 to count as normals.
 _UNIT_TOLERANCE = 1e-3
+
+
+def intensity_limits(attributes: Attributes) -> tuple[float, float] | None:
+    """``attributes[INTENSITY_LIMITS]`` as (low, high), None when absent; InputError unless
+    two finite numbers with low < high."""
+    limits = attributes.get(INTENSITY_LIMITS)
+    if limits is None:
+        return None
+    try:
+        low, high = (float(v) for v in np.asarray(limits, dtype=np.float64).reshape(-1))
+    except (TypeError, ValueError):
+        raise InputError(f"attributes[{INTENSITY_LIMITS!r}] must be two numbers (none, full), "
+                         f"got {limits!r}") from None
+    if not (math.isfinite(low) and math.isfinite(high) and low < high):
+        raise InputError(f"attributes[{INTENSITY_LIMITS!r}] must be finite with none < full, "
+                         f"got {low!r}, {high!r}")
+    return low, high
 
 
 def is_reserved(name: str) -> bool:

@@ -12,17 +12,21 @@ when full intensity is 255 and uint16 when it is 65535 (the scan's ``colorLimits
 fields' declared range; another range is stretched over 16 bits, and 8-bit scans widen to 16
 bits when another scan has 16), as :mod:`hsurf.io.colours` expects; the others under their
 E57 names (``intensity``, ``rowIndex``, ``timeStamp``, ...; an extension's ``prefix:name`` as
-``prefix_name``), in the smallest dtype that holds the field's declared range. A field
-missing from some of the scans is left out. With several scans, ``"scan"`` is each point's
-scan (in file order). Where the scans have poses, the scanners' positions are known:
-``"_viewpoint"`` (3,) for a file of one scan, else ``"_scan_origins"`` (S, 3) float64, so that
-``_scan_origins[scan]`` is each point's own scanner.
+``prefix_name``), in the smallest dtype that holds the field's declared range. The
+intensity's limits (``intensityLimits``, else an integer field's declared range) become
+``"_intensity_limits"``; scans of different limits are put on 0..1 (float32) before they
+merge, unless one has none. A field missing from some of the scans is left out. With
+several scans, ``"scan"`` is each point's scan (in file order). Where the scans have poses,
+the scanners' positions are known: ``"_viewpoint"`` (3,) for a file of one scan, else
+``"_scan_origins"`` (S, 3) float64, so that ``_scan_origins[scan]`` is each point's own
+scanner.
 
 Writing: one scan per sensor, coordinates as 64-bit floats in the scan's frame (the sensor
 at its origin: the pose is a translation to ``_scan_origins[s]`` or ``"_viewpoint"``; no pose
 when neither is given), normals as float32 ``nor:normalX/Y/Z``, and the standard per-point
 fields among the attributes (``intensity``, colours with the limits that mean full
-intensity, row / column / return indices, ``timeStamp`` and the invalid flags). E57 has no
+intensity, row / column / return indices, ``timeStamp`` and the invalid flags; the
+intensity's limits are ``"_intensity_limits"``, else :func:`_usual_limits`). E57 has no
 place for other attributes without an extension, so they are not written. A scan's
 coordinates are stored relative to its sensor, so they read back within a rounding step of
 the sensor's coordinates (exactly when no sensor is given).
@@ -38,7 +42,15 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, MissingDependencyError, PointCloudFileError
-from ._common import NORMALS, VIEWPOINT, Attributes, normals_to_write, point_attributes
+from ._common import (
+    INTENSITY_LIMITS,
+    NORMALS,
+    VIEWPOINT,
+    Attributes,
+    intensity_limits,
+    normals_to_write,
+    point_attributes,
+)
 
 NORMALS_URI = "http://www.libe57.org/E57_NOR_surface_normals.txt"
 SCAN = "scan"
@@ -169,14 +181,14 @@ def _read_fields(libe57: Any, image: Any,
     return fields, ranges
 
 
-def _colour_range(libe57: Any, scan: Any, ranges: dict[str, tuple[int, int]],
+def _field_limits(scan: Any, ranges: dict[str, tuple[int, int]], group: str,
                   name: str) -> tuple[float, float] | None:
-    """The values of a colour field that mean none and full intensity: the scan's
-    ``colorLimits`` when it states them, else the field's declared range (None for a
-    floating-point field without limits)."""
+    """The values of a colour or intensity field that mean none and full intensity: the
+    scan's ``colorLimits`` / ``intensityLimits`` (`group`) when it states them, else the
+    field's declared range (None for a floating-point field without limits)."""
     ends = (f"{name}Minimum", f"{name}Maximum")
-    if all(scan.isDefined(f"colorLimits/{end}") for end in ends):
-        low, high = (scan["colorLimits"][end].value() for end in ends)
+    if all(scan.isDefined(f"{group}/{end}") for end in ends):
+        low, high = (scan[group][end].value() for end in ends)
         if all(isinstance(v, int | float) for v in (low, high)):
             return float(low), float(high)
     return ranges.get(name)
@@ -185,11 +197,11 @@ def _colour_range(libe57: Any, scan: Any, ranges: dict[str, tuple[int, int]],
 def _standard_colours(libe57: Any, scan: Any, fields: dict[str, np.ndarray],
                       ranges: dict[str, tuple[int, int]]) -> None:
     """In place: integer colour fields as uint8 (full intensity 255) or uint16 (65535), from
-    their range (:func:`_colour_range`); other ranges are stretched over 16 bits, values
+    their range (:func:`_field_limits`); other ranges are stretched over 16 bits, values
     beyond the range saturate. Floating-point colours stay as they are."""
     for name in _COLOURS:
         values = fields.get(name)
-        span = _colour_range(libe57, scan, ranges, name)
+        span = _field_limits(scan, ranges, "colorLimits", name)
         if values is None or span is None or values.dtype.kind not in "iu":
             continue
         low, high = span
@@ -215,11 +227,16 @@ def _chunk_buffers(libe57: Any, image: Any,
     return chunks, buffers
 
 
-def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """One scan's valid points (N, 3) float64 in file coordinates, and its other fields
-    (normals turned into file coordinates too, colours as :func:`_standard_colours` says)."""
+def _scan_cloud(libe57: Any, image: Any, scan: Any
+                ) -> tuple[np.ndarray, dict[str, np.ndarray], tuple[float, float] | None]:
+    """One scan's valid points (N, 3) float64 in file coordinates, its other fields
+    (normals turned into file coordinates too, colours as :func:`_standard_colours` says)
+    and its intensity's limits (:func:`_field_limits`; None when unknown)."""
     fields, ranges = _read_fields(libe57, image, scan)
     _standard_colours(libe57, scan, fields, ranges)
+    intensity = _field_limits(scan, ranges, "intensityLimits", "intensity")
+    if intensity is not None and not intensity[0] < intensity[1]:
+        intensity = None
     if all(name in fields for name in _CARTESIAN):
         local = np.column_stack([fields[name] for name in _CARTESIAN])
     elif all(name in fields for name in _SPHERICAL):
@@ -243,7 +260,7 @@ def _scan_cloud(libe57: Any, image: Any, scan: Any) -> tuple[np.ndarray, dict[st
         normals = np.column_stack([kept[name] for name in _NORMAL_FIELDS]) @ turn.T
         for axis, name in enumerate(_NORMAL_FIELDS):
             kept[name] = normals[:, axis].astype(kept[name].dtype)
-    return points, kept
+    return points, kept, intensity
 
 
 def _attribute_name(field: str) -> str:
@@ -269,16 +286,21 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
         raise PointCloudFileError(f"{path}: cannot read as E57: {_message(exc)}") from None
     finally:
         image.close()
-    points = np.concatenate([cloud for cloud, _ in scans])
-    common = [name for name in scans[0][1] if all(name in fields for _, fields in scans)]
+    points = np.concatenate([cloud for cloud, _, _ in scans])
+    common = [name for name in scans[0][1] if all(name in fields for _, fields, _ in scans)]
     for name in set(common) & set(_COLOURS):  # one depth for all scans: 8 bits widen to 16
-        if any(fields[name].dtype == np.uint16 for _, fields in scans):
-            for _, fields in scans:
+        if any(fields[name].dtype == np.uint16 for _, fields, _ in scans):
+            for _, fields, _ in scans:
                 if fields[name].dtype == np.uint8:
                     fields[name] = fields[name].astype(np.uint16) * np.uint16(257)
     attributes: Attributes = {}
+    if "intensity" in common:
+        limits = _common_intensity(scans)
+        if limits is not None:
+            attributes[INTENSITY_LIMITS] = np.array(limits, dtype=np.float64)
     for name in common:
-        attributes[_attribute_name(name)] = np.concatenate([fields[name] for _, fields in scans])
+        attributes[_attribute_name(name)] = np.concatenate([fields[name]
+                                                            for _, fields, _ in scans])
     if all(_attribute_name(name) in attributes for name in _NORMAL_FIELDS):
         attributes[NORMALS] = np.column_stack(
             [attributes.pop(_attribute_name(name)) for name in _NORMAL_FIELDS]
@@ -289,10 +311,27 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
     else:
         kind = np.uint16 if len(scans) <= np.iinfo(np.uint16).max else np.uint32
         attributes[SCAN] = np.repeat(np.arange(len(scans), dtype=kind),
-                                     [len(cloud) for cloud, _ in scans])
+                                     [len(cloud) for cloud, _, _ in scans])
         if posed:
             attributes[SCAN_ORIGINS] = origins
     return points, attributes
+
+
+def _common_intensity(scans: list[tuple[np.ndarray, dict[str, np.ndarray],
+                                         tuple[float, float] | None]]
+                      ) -> tuple[float, float] | None:
+    """The intensity limits of the merged scans. Scans of different limits are brought onto
+    0..1 first (float32, in place), so that one value means one return strength in every
+    scan; with a scan whose limits are unknown they are merged as stored (None)."""
+    spans = [span for _, _, span in scans]
+    if all(span == spans[0] for span in spans):
+        return spans[0]
+    if any(span is None for span in spans):
+        return None
+    for _, fields, (low, high) in scans:
+        values = fields["intensity"].astype(np.float64)
+        fields["intensity"] = ((values - low) / (high - low)).astype(np.float32)
+    return 0.0, 1.0
 
 
 def _groups(n: int, attributes: Attributes) -> list[tuple[np.ndarray, np.ndarray | None]]:
@@ -394,8 +433,30 @@ def _limits(libe57: Any, image: Any, names: tuple[str, ...], nodes: list[Any]) -
     return limits
 
 
+def _usual_limits(values: np.ndarray, dtype: np.dtype) -> tuple[float, float] | None:
+    """Intensity limits when none are stated: the full range of 8- and 16-bit unsigned
+    integers (LAS intensity is 16 bits over the sensor's range), 0..1 for floats within it;
+    else None (the data's range is declared)."""
+    if dtype in (np.uint8, np.uint16):
+        return 0.0, float(np.iinfo(dtype).max)
+    if dtype.kind == "f" and values.size and values.min() >= 0 and values.max() <= 1:
+        return 0.0, 1.0
+    return None
+
+
+def _stated_limits(libe57: Any, image: Any, name: str, limits: tuple[float, float]) -> Any:
+    """A ``*Limits`` structure of the given (none, full) values: integers when both are."""
+    structure = libe57.StructureNode(image)
+    whole = all(float(v).is_integer() and abs(v) < 2**63 for v in limits)
+    for end, value in zip(("Minimum", "Maximum"), limits, strict=True):
+        node = libe57.IntegerNode(image, int(value)) if whole else libe57.FloatNode(image, value)
+        structure.set(f"{name}{end}", node)
+    return structure
+
+
 def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray,
-                origin: np.ndarray | None, columns: dict[str, np.ndarray]) -> None:
+                origin: np.ndarray | None, columns: dict[str, np.ndarray],
+                limits: tuple[float, float] | None = None) -> None:
     scan = libe57.StructureNode(image)
     image.root()["data3D"].append(scan)
     scan.set("guid", libe57.StringNode(image, f"{{{uuid.uuid4()}}}"))
@@ -417,7 +478,9 @@ def _write_scan(libe57: Any, image: Any, index: int, local: np.ndarray,
         bounds.set(f"{axis}Maximum", libe57.FloatNode(image, nodes[name].maximum()))
     scan.set("cartesianBounds", bounds)
     if "intensity" in nodes:
-        scan.set("intensityLimits", _limits(libe57, image, ("intensity",), [nodes["intensity"]]))
+        limits = limits or _usual_limits(arrays["intensity"], columns["intensity"].dtype)
+        scan.set("intensityLimits", _limits(libe57, image, ("intensity",), [nodes["intensity"]])
+                 if limits is None else _stated_limits(libe57, image, "intensity", limits))
     if all(name in nodes for name in _COLOURS):
         scan.set("colorLimits", _limits(libe57, image, _COLOURS, [nodes[c] for c in _COLOURS]))
     if origin is not None:  # no pose where the sensor is not known
@@ -472,6 +535,7 @@ def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
     normals = normals_to_write(normals, attributes)
     columns = _columns(n, normals, attributes)
     groups = _groups(n, attributes)
+    limits = intensity_limits(attributes)
     try:
         image = libe57.ImageFile(str(path), "w")
     except libe57.E57Exception as exc:
@@ -484,7 +548,7 @@ def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
             if origin is not None:
                 local = local - origin
             _write_scan(libe57, image, index, local, origin,
-                        {name: values[rows] for name, values in columns.items()})
+                        {name: values[rows] for name, values in columns.items()}, limits)
         closing = True
         image.close()  # writes the XML section: a full disk shows here
     except BaseException as exc:

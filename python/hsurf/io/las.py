@@ -17,7 +17,9 @@ Writing without a source makes a LAS 1.4 file, point format 7 when red, green an
 attributes (else 6), offsets at the whole-number floor of the centre and per-axis power-of-ten
 scales as fine as 32-bit integers allow. Attributes naming a standard dimension are stored
 there when their values fit it exactly; the others become extra dimensions (renamed
-``<name>_extra`` when the name is a standard one).
+``<name>_extra`` when the name is a standard one). An ``intensity`` with stated limits
+(``"_intensity_limits"``, from E57) is first normalised over them to 16 bits, as LAS stores
+intensity.
 """
 
 from __future__ import annotations
@@ -32,7 +34,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError, MissingDependencyError, PointCloudFileError
-from ._common import NORMALS, READ_ERRORS, Attributes, normals_to_write, point_attributes
+from ._common import (
+    NORMALS,
+    READ_ERRORS,
+    Attributes,
+    intensity_limits,
+    normals_to_write,
+    point_attributes,
+)
 
 SOURCE = "_las"
 NORMAL_DIMENSIONS = ("NormalX", "NormalY", "NormalZ")
@@ -208,6 +217,26 @@ def _extra_params(name: str, array: np.ndarray) -> list[tuple[str, np.ndarray, A
             for j in range(array.shape[1])]
 
 
+def _normalised_intensity(attributes: Attributes, n: int) -> Attributes:
+    """With stated intensity limits (E57's intensityLimits), `intensity` normalised as LAS
+    stores it: 16 bits over the sensor's range, none -> 0 and full -> 65535 (values beyond
+    the limits saturate). Without them, or when the values are not (n,) finite numbers, the
+    attributes are returned as they are (and intensity is kept if it fits, else as
+    ``intensity_extra``)."""
+    limits = intensity_limits(attributes)
+    values = attributes.get("intensity")
+    if limits is None or values is None:
+        return attributes
+    values = np.asarray(values)
+    if values.shape != (n,) or values.dtype.kind not in "iuf" or not np.isfinite(values).all():
+        return attributes
+    low, high = limits
+    if (low, high) == (0.0, 65535.0) and values.dtype.kind in "iu":
+        return attributes
+    scaled = (values.astype(np.float64) - low) * (65535 / (high - low))
+    return {**attributes, "intensity": np.clip(np.round(scaled), 0, 65535).astype(np.uint16)}
+
+
 def _new_header(points: np.ndarray, attributes: Attributes):
     import laspy
 
@@ -256,6 +285,8 @@ def write_las(
         compress = path.name.lower().endswith(".laz")
     normals = normals_to_write(normals, attributes)
     source = attributes.get(SOURCE)
+    if source is None:
+        attributes = _normalised_intensity(attributes, n)
     header = copy.deepcopy(source.header) if source is not None else _new_header(points,
                                                                                  attributes)
     fmt = header.point_format
