@@ -1145,7 +1145,7 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
                 raise InputError(f"{name}: not every point got a normal")
             dst = out / name
             scene._write_las(laspy, Path(unit.info["path"]), dst, work / "normals.f32", unit.n,
-                             solved["chunk_points"], _viewpoint(context))
+                             solved["chunk_points"], _facing(context))
             record.update(output_size=dst.stat().st_size,
                           seconds=time.perf_counter() - start)
             _write_json(_done_path(out, name), record)
@@ -1164,20 +1164,20 @@ def _run_unit(context_path: str, file: int, part: int | None) -> dict[str, Any]:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def _viewpoint(context: dict[str, Any]) -> np.ndarray | Trajectory | str | None:
-    """The run's fixed viewpoint, its Trajectory (read once per process), scene.UP, or
-    None."""
+def _facing(context: dict[str, Any]) -> scene.Facing | None:
+    """How the run orients its outputs: upwards, towards its fixed viewpoint or its
+    Trajectory (read once per process), or None."""
     if context["options"].get("up"):
-        return scene.UP
+        return scene.Facing.of("up", None)
     path = context.get("trajectory")
     if path is not None:
         if path not in _TRAJECTORIES:
             table = np.load(path)
             _TRAJECTORIES.clear()
             _TRAJECTORIES[path] = Trajectory(table[:, 0], table[:, 1:])
-        return _TRAJECTORIES[path]
+        return scene.Facing.of("viewpoint", _TRAJECTORIES[path])
     vp = context["options"]["viewpoint"]
-    return None if vp is None else np.asarray(vp, dtype=np.float64)
+    return scene.Facing.of("viewpoint", None if vp is None else np.asarray(vp, np.float64))
 
 
 _TRAJECTORIES: dict[str, Trajectory] = {}
@@ -1250,9 +1250,8 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
     """Spills the scene's points inside the (x, y) `box` (and the unit's core) into per-tile
     files of a fresh :class:`scene._Tiling`; checks counts and header bounds of files read."""
     laspy = scene._import_laspy()
-    trajectory = _viewpoint(unit.context)
-    if not isinstance(trajectory, Trajectory):
-        trajectory = None
+    facing = _facing(unit.context)
+    trajectory = None if facing is None else facing.trajectory
     span = [np.inf, -np.inf]  # of the core points' gps_time
     folder.mkdir(exist_ok=True)
     spill = folder / "gathered.bin"
@@ -1433,7 +1432,7 @@ def _run_finalize(context_path: str, file: int) -> dict[str, Any]:
         laspy = scene._import_laspy()
         dst = out / name
         scene._write_las(laspy, Path(f["path"]), dst, normals, n, chunk_points,
-                         _viewpoint(context))
+                         _facing(context))
         record = dict(_fingerprint(context, f, cells), regions=regions, read=read,
                       worker=_worker_name(), output_size=dst.stat().st_size,
                       seconds=time.perf_counter() - start)

@@ -60,8 +60,6 @@ NORMAL_DIMENSIONS = ("NormalX", "NormalY", "NormalZ")
 #: Working memory per point of a tile's cloud: float64 coordinates and indices as gathered,
 #: the sorted copies, the native float32 copy and KD-tree, results. Measured, then rounded up.
 TILE_BYTES_PER_POINT = 200
-#: The orientation of ``orient="up"`` where a viewpoint would be (n_z >= 0).
-UP = "up"
 
 #: Memory per point of ``orient="mst"``, which runs on the whole scene at once (measured).
 MST_BYTES_PER_POINT = 700
@@ -198,10 +196,9 @@ def process_las(
     las_io.check_laz_backend(dst)
     if orient not in (None, "none", "viewpoint", "mst", "up"):
         raise InputError(f"orient must be None, 'viewpoint', 'mst' or 'up', not {orient!r}")
-    vp: np.ndarray | Trajectory | str | None = viewpoint_for(orient, viewpoint)
+    vp = viewpoint_for(orient, viewpoint)
     trajectory = vp if isinstance(vp, Trajectory) else None
-    if orient == "up":
-        vp = UP
+    facing = Facing.of(orient, vp)
 
     budget = check_memory_budget(memory_budget_mb) * 2**20
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
@@ -231,7 +228,7 @@ def process_las(
     try:
         if n == 0:  # an empty file: an empty copy with the normal dimensions
             (work / "normals.f32").touch()
-            _write_las(laspy, src, dst, work / "normals.f32", 0, chunk_points, vp)
+            _write_las(laspy, src, dst, work / "normals.f32", 0, chunk_points, facing)
             return SceneSummary(0, 0, 0, time.perf_counter() - start_time)
         coords = work / "coords.f64"
         bbox, times = _spill_coordinates(laspy, src, coords, chunk_points, n,
@@ -257,7 +254,7 @@ def process_las(
         source.remove()
         if orient == "mst":
             _orient_file_mst(laspy, src, normals_file, n, engine.threads)
-        _write_las(laspy, src, dst, normals_file, n, chunk_points, vp)
+        _write_las(laspy, src, dst, normals_file, n, chunk_points, facing)
         return SceneSummary(n, runner.tiles_done, runner.recomputed,
                             time.perf_counter() - start_time)
     finally:
@@ -889,13 +886,44 @@ def _orient_file_mst(laspy: ModuleType, src: Path, normals_file: Path, n: int,
     normals.tofile(normals_file)
 
 
-def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,
-               chunk_points: int, viewpoint: np.ndarray | Trajectory | str | None) -> None:
-    """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions,
-    oriented towards `viewpoint` (a Trajectory: at each point's gps_time; :data:`UP`:
-    upwards) when given."""
-    from .orient import face_up, orient_normals
+@dataclass(frozen=True)
+class Facing:
+    """How an out-of-core writer orients each chunk of normals: towards a fixed `viewpoint`
+    (3,), towards a `trajectory` at each point's gps_time, or upwards (`up`: n_z >= 0)."""
 
+    viewpoint: np.ndarray | None = None
+    trajectory: Trajectory | None = None
+    up: bool = False
+
+    @classmethod
+    def of(cls, orient: str | None, viewpoint: np.ndarray | Trajectory | None
+           ) -> Facing | None:
+        """The facing of checked options (see :func:`_validation.viewpoint_for`); None
+        when the normals stay unoriented."""
+        if orient == "up":
+            return cls(up=True)
+        if isinstance(viewpoint, Trajectory):
+            return cls(trajectory=viewpoint)
+        return None if viewpoint is None else cls(viewpoint=np.asarray(viewpoint, np.float64))
+
+    def apply(self, normals: np.ndarray, chunk: Any, what: str) -> np.ndarray:
+        """`normals` (M, 3) of the laspy `chunk`'s points, oriented (in place for `up`)."""
+        from .orient import face_up, orient_normals
+
+        if self.up:
+            face_up(normals)
+            return normals
+        xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], axis=1)
+        here = self.viewpoint
+        if self.trajectory is not None:  # the sensor at each point's time
+            here = self.trajectory.positions_at(np.asarray(chunk.gps_time), what)
+        return orient_normals(xyz, normals, method="viewpoint", viewpoint=here)
+
+
+def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,
+               chunk_points: int, facing: Facing | None) -> None:
+    """Copies `src` point by point to `dst` (atomically) with normals as extra dimensions,
+    oriented as `facing` says when given."""
     header = _read_header(laspy, src)
     evlrs = header.evlrs if header.version.minor >= 4 and header.evlrs else None
     present = set(header.point_format.extra_dimension_names)
@@ -910,15 +938,8 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
             for chunk in _chunks(laspy, src, chunk_points):
                 m = len(chunk)
                 normals = _read_normals(nf, done, m)
-                if isinstance(viewpoint, str):  # UP
-                    face_up(normals)
-                elif viewpoint is not None:
-                    xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y),
-                                    np.asarray(chunk.z)], axis=1)
-                    here = viewpoint
-                    if isinstance(viewpoint, Trajectory):  # the sensor at each point's time
-                        here = viewpoint.positions_at(np.asarray(chunk.gps_time), str(src))
-                    normals = orient_normals(xyz, normals, method="viewpoint", viewpoint=here)
+                if facing is not None:
+                    normals = facing.apply(normals, chunk, str(src))
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:
                     out.array[name] = chunk.array[name]
