@@ -696,13 +696,36 @@ def test_other_signatures(data, message):
         hsurf.Engine(data())
 
 
+def test_a_model_with_external_data_is_refused_wherever_it_is_run(tmp_path, monkeypatch):
+    """Weights in external data files would be looked for relative to the working directory
+    (the engine builds the session from bytes): refused, saying why, from any folder."""
+    onnx = pytest.importorskip("onnx")
+    from hsurf.models import default_model_path
+
+    for name, data in (("tiny", constant_normal_model(P)),  # fails in shape inference
+                       ("shipped", default_model_path().read_bytes())):  # fails on its data
+        path = tmp_path / f"{name}.onnx"
+        onnx.save(onnx.load_from_string(data), str(path), save_as_external_data=True,
+                  all_tensors_to_one_file=True, location=f"{name}.data", size_threshold=0)
+        assert (tmp_path / f"{name}.data").is_file()
+        for folder in (tmp_path.parent, tmp_path):  # elsewhere, and beside its data file
+            monkeypatch.chdir(folder)
+            with pytest.raises(hsurf.ModelError, match=f"{name}.onnx: the model keeps weights "
+                               "in external data files, which hsurf does not load"):
+                hsurf.Engine(path)
+        with pytest.raises(hsurf.ModelError, match="external data files"):
+            hsurf.Engine(path.read_bytes())
+
+
 @pytest.mark.parametrize("meta, message", [
     ({"hsurf.format": "", "hsurf.patch_size": str(P)}, "format '' is not supported"),
     ({"hsurf.format": "1.0", "hsurf.patch_size": str(P)}, "format '1.0'"),
     ({"hsurf.format": "1", "hsurf.patch_size": ""}, "not an integer"),
     ({"hsurf.format": "1", "hsurf.patch_size": "16.0"}, "not an integer"),
     ({"hsurf.format": "1", "hsurf.patch_size": "16 points"}, "not an integer"),
-    ({"hsurf.format": "1", "hsurf.patch_size": "99999999999999"}, "not an integer"),
+    ({"hsurf.format": "1", "hsurf.patch_size": "99999999999999"}, "99999999999999 is out of"),
+    ({"hsurf.format": "1", "hsurf.patch_size": " 16"}, "not an integer"),
+    ({"hsurf.format": "1", "hsurf.patch_size": "+16"}, "not an integer"),
     ({"hsurf.format": "1", "hsurf.patch_size": "1"}, "out of range"),
     ({"hsurf.format": "1", "hsurf.patch_size": "-16"}, "out of range"),
     ({"hsurf.format": "1", "hsurf.patch_size": "100001"}, "out of range"),
@@ -720,7 +743,7 @@ def test_bad_metadata_values(meta, message):
         hsurf.Engine(constant_normal_model(P, metadata=meta))
 
 
-@pytest.mark.parametrize("value", ["0", str(P + 1), "x", "8 "])
+@pytest.mark.parametrize("value", ["0", str(P + 1), "x", "8 ", "-4", "99999999999"])
 def test_bad_point_normals_metadata(value):
     meta = {"hsurf.format": "1", "hsurf.patch_size": str(P), "hsurf.point_normals": value}
     with pytest.raises(hsurf.ModelError, match="point_normals"):

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cctype>
 #include <cstring>
 #include <fstream>
 #include <onnxruntime_cxx_api.h>
@@ -24,6 +25,9 @@ constexpr const char* kInput = "patches";
 constexpr const char* kOutput = "normals";
 constexpr const char* kPointOutput = "point_normals";
 
+// Where external data files of a model are looked for: nowhere (see make_options).
+constexpr const char* kNoExternalDataFolder = "/nonexistent/hsurf-models-hold-no-external-data";
+
 Ort::SessionOptions make_options(const ModelOptions& options) {
   if (options.threads < 1 || options.threads > kMaxThreads)
     throw InputError("threads must be between 1 and " + std::to_string(kMaxThreads) + ", not " +
@@ -38,6 +42,11 @@ Ort::SessionOptions make_options(const ModelOptions& options) {
   // No CPU arena: its power-of-two growth can double peak memory; plain allocations keep the
   // footprint of a batch what it needs, so memory budgets hold.
   so.DisableCpuMemArena();
+  // A model is one file: weights kept in external data files would be looked for relative
+  // to the working directory (the session is built from bytes), so they are looked for in a
+  // folder that does not exist, and such a model is refused with a message that says so.
+  so.AddConfigEntry("session.model_external_initializers_file_folder_path",
+                    kNoExternalDataFolder);
   if (options.device == "cuda") {
     const auto providers = available_providers();
     if (std::find(providers.begin(), providers.end(), "CUDAExecutionProvider") == providers.end())
@@ -50,6 +59,20 @@ Ort::SessionOptions make_options(const ModelOptions& options) {
     throw InputError("device must be 'cpu' or 'cuda', not '" + options.device + "'");
   }
   return so;
+}
+
+// A count from the model's metadata: decimal digits (no '+', spaces or other text); a
+// negative or more than 9-digit value is out of range.
+int metadata_int(const std::string& key, const std::string& text) {
+  const bool negative = !text.empty() && text[0] == '-';
+  const std::string body = negative ? text.substr(1) : text;
+  const bool digits = !body.empty() && std::all_of(body.begin(), body.end(), [](char c) {
+    return c >= '0' && c <= '9';
+  });
+  if (!digits) throw ModelError("metadata '" + key + "' = '" + text + "' is not an integer");
+  if (negative || body.size() > 9)
+    throw ModelError("metadata '" + key + "' = " + text + " is out of range");
+  return std::stoi(body);
 }
 
 std::string describe_shape(const std::vector<int64_t>& shape) {
@@ -87,6 +110,14 @@ std::shared_ptr<Model> Model::from_bytes(const std::string& bytes, const ModelOp
   try {
     session->session = Ort::Session(env, bytes.data(), bytes.size(), so);
   } catch (const Ort::Exception& e) {
+    std::string message = e.what();
+    std::transform(message.begin(), message.end(), message.begin(),
+                   [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
+    if (message.find("external") != std::string::npos)  // the folder above, or shape inference
+      throw ModelError(
+          "the model keeps weights in external data files, which hsurf does not load: an "
+          "hsurf model is one .onnx file (save it with onnx.save(model, path, "
+          "save_as_external_data=False))");
     throw ModelError(std::string("not a loadable ONNX model (truncated or not ONNX?): ") +
                      e.what());
   }
@@ -116,13 +147,7 @@ void Model::check_contract() {
   auto ps = metadata_.find("hsurf.patch_size");
   if (ps == metadata_.end())
     throw ModelError("hsurf model lacks the metadata key 'hsurf.patch_size'");
-  try {
-    size_t used = 0;
-    patch_size_ = std::stoi(ps->second, &used);
-    if (used != ps->second.size()) throw std::invalid_argument("trailing characters");
-  } catch (const std::exception&) {
-    throw ModelError("metadata 'hsurf.patch_size' = '" + ps->second + "' is not an integer");
-  }
+  patch_size_ = metadata_int("hsurf.patch_size", ps->second);
   if (patch_size_ < 2 || patch_size_ > 100000)
     throw ModelError("metadata 'hsurf.patch_size' = " + ps->second + " is out of range");
   auto bpp = metadata_.find("hsurf.bytes_per_patch");
@@ -185,13 +210,7 @@ void Model::check_contract() {
     has_points = true;
     if (pn == metadata_.end())
       throw ModelError("model has an output 'point_normals' but no 'hsurf.point_normals' metadata");
-    try {
-      size_t used = 0;
-      point_normals_ = std::stoi(pn->second, &used);
-      if (used != pn->second.size()) throw std::invalid_argument("trailing characters");
-    } catch (const std::exception&) {
-      throw ModelError("metadata 'hsurf.point_normals' = '" + pn->second + "' is not an integer");
-    }
+    point_normals_ = metadata_int("hsurf.point_normals", pn->second);
     if (point_normals_ < 1 || point_normals_ > patch_size_)
       throw ModelError("metadata 'hsurf.point_normals' must be in [1, patch size]");
     auto info = s.GetOutputTypeInfo(i);  // must outlive the shape view below
