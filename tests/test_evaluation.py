@@ -314,9 +314,15 @@ def test_cli_mode_is_used_and_reported(folder, tmp_path, capsys):
         reports[mode] = json.loads(out.read_text())
         assert reports[mode]["model"]["mode"] == expected
     assert reports["auto"]["lists"] == reports["fast"]["lists"]
+    # --mode fast with a model without the head: per-point, with the note hsurf normals gives.
+    out = tmp_path / "fallback.json"
     code = cli.main(["eval", str(folder), "--lists", "planes", "--model", str(model_file_of(
-        tmp_path)), "--mode", "fast", "--quiet"])
-    assert code == 2 and "patch-to-patch head" in capsys.readouterr().err
+        tmp_path)), "--threads", "1", "--pca-k", "32", "--mode", "fast", "--json", str(out)])
+    captured = capsys.readouterr()
+    assert code == 0 and "mode per-point" in captured.out
+    assert "hsurf: note: this model has no patch-to-patch head; --fast runs per-point mode" \
+        in captured.err
+    assert json.loads(out.read_text())["model"]["mode"] == "per-point"
 
 
 def model_file_of(root: Path) -> Path:
@@ -342,10 +348,29 @@ def test_cli_heatmap_of_a_shape_outside_the_lists(folder, tmp_path, capsys):
     (["--lists", "nope"], "list file not found"),
     (["--lists", "planes", "--heatmap", "ghost"], "not in"),
     (["--lists", "planes", "--heatmap-png", "h.png"], "--heatmap-png needs --heatmap"),
+    (["--lists", "planes", "--heatmap", "tiny"], "--heatmap: tiny has 40 points; evaluating "
+                                                 "needs 512"),
 ])
-def test_cli_errors(folder, capsys, extra, message):
+def test_cli_errors(folder, capsys, extra, message, monkeypatch):
+    import hsurf.evaluation
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("evaluated before the error")
+
+    if "--heatmap" in extra:  # found before the evaluation
+        monkeypatch.setattr(hsurf.evaluation, "evaluate", no_work)
     assert cli.main(["eval", str(folder), "--threads", "1", *extra]) == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("hsurf: error: ") and message in err, err
+
+
+def test_cli_seed_must_not_be_negative(folder, capsys):
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["eval", str(folder), "--lists", "planes", "--seed", "-1", "--max-queries", "2"])
+    assert stop.value.code == 2
+    assert "--seed: expected a non-negative integer, got '-1'" in capsys.readouterr().err
+    with pytest.raises(InputError, match="seed must be a non-negative integer, not -1"):
+        evaluate(folder, ["planes"], pca_k=(32,), max_queries=2, seed=-1)
 
 
 def test_cli_output_destinations_are_checked_before_the_evaluation(folder, tmp_path, capsys,
@@ -404,6 +429,31 @@ def test_zero_ground_truth_normals_are_dropped_not_scored(tmp_path):
     assert (whole.dropped, cut.dropped) == (0, 10)
     np.testing.assert_array_equal(cut.query_indices, queries[10:])
     np.testing.assert_allclose(cut.errors["PCA k=32"], whole.errors["PCA k=32"][10:])
+
+
+def test_non_finite_ground_truth_normals_are_dropped_like_zero_ones(tmp_path):
+    """A NaN row in a .normals file (at a query point or not) loses that point, counted, not
+    the whole run; training data stays strict. A .pidx that is a folder is an error."""
+    from hsurf.training.data.pcpnet import PcpnetFormatError
+
+    points, normals = _sphere(2000, seed=7)
+    root = tmp_path / "pcpnet"
+    queries = np.arange(0, 2000, 10)
+    write_shape(root, "s", points, normals, queries)
+    lines = (root / "s.normals").read_text().splitlines()
+    for row in (0, 5):  # a query point and a point that is not one
+        lines[row] = "nan nan nan"
+    (root / "s.normals").write_text("\n".join(lines) + "\n")
+    (root / "list.txt").write_text("s\n")
+    result = evaluate(root, ["list"], pca_k=(32,), threads=1)
+    done = result.shapes["s"]
+    assert done.dropped == 1 and done.query_indices[0] == 10
+    with pytest.raises(PcpnetFormatError, match="s.normals:1: non-finite value"):
+        read_shape(root, "s")
+    (root / "s.pidx").unlink()
+    (root / "s.pidx").mkdir()
+    with pytest.raises(PcpnetFormatError, match="s.pidx: is not a file"):
+        read_shape(root, "s", finite_normals=False)
 
 
 # ---------------------------------------------------------------------------

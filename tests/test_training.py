@@ -738,3 +738,26 @@ def test_checkpoints_that_are_not_ours(tmp_path):
             load_checkpoint(tmp_path / name)
         with pytest.raises(InputError, match=message):
             model_from_checkpoint(tmp_path / name)
+
+
+def test_damaged_checkpoints_are_named_not_tracebacks(trained_run, tmp_path, capsys):
+    """Our format tag with missing or mismatched content: a one-line InputError (exit 2 from
+    hsurf export), not a KeyError or a state-dict traceback."""
+    from hsurf import cli
+    from hsurf.errors import InputError
+    from hsurf.training.train import model_from_checkpoint
+
+    run, _, _ = trained_run
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    torch.save({"format": state["format"]}, tmp_path / "tag_only.pt")
+    cut = dict(state, model={k: v for k, v in list(state["model"].items())[1:]})
+    cut.pop("model_average", None)
+    torch.save(cut, tmp_path / "cut.pt")
+    for name, message in [("tag_only.pt", "a damaged hsurf checkpoint: it has no 'model_config'"),
+                          ("cut.pt", "its 'model' weights do not fit its model configuration")]:
+        with pytest.raises(InputError, match=message):
+            model_from_checkpoint(tmp_path / name)
+        assert cli.main(["export", str(tmp_path / name), "-o", str(tmp_path / "m.onnx")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("hsurf: error: ") and message in err and "Traceback" not in err
+        assert not (tmp_path / "m.onnx").exists()

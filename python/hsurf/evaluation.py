@@ -280,6 +280,19 @@ def pca_label(k: int) -> str:
     return f"PCA k={k}"
 
 
+def _check_subsample(max_queries: int | None, seed: int) -> None:
+    if max_queries is not None and (not is_int(max_queries) or max_queries < 1):
+        raise InputError(f"max_queries must be a positive integer or None, not {max_queries!r}")
+    if not is_int(seed) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, not {seed!r}")
+
+
+def needed_points(engine: Engine | None, pca_k: Iterable[int]) -> int:
+    """The fewest points a shape needs to be evaluated: the patch size and every k."""
+    ks = _check_pca_k(pca_k)
+    return max(ks + ([engine.patch_size] if engine is not None else []), default=1)
+
+
 def _query_indices(shape: Shape, max_queries: int | None, seed: int) -> tuple[np.ndarray, str]:
     if shape.query_indices is not None:
         queries, source = np.asarray(shape.query_indices, dtype=np.int64), QUERY_SOURCE_PIDX
@@ -313,9 +326,8 @@ def evaluate_shape(
             no query point with a ground-truth normal (an empty .pidx, say).
     """
     ks = _check_pca_k(pca_k)
-    if max_queries is not None and (not is_int(max_queries) or max_queries < 1):
-        raise InputError(f"max_queries must be a positive integer or None, not {max_queries!r}")
-    needed = max(ks + ([engine.patch_size] if engine is not None else []), default=1)
+    _check_subsample(max_queries, seed)
+    needed = needed_points(engine, ks)
     if len(shape) < needed:
         raise InputError(f"{shape.name} has {len(shape)} points; evaluating needs {needed}")
     queries, source = _query_indices(shape, max_queries, seed)
@@ -376,6 +388,7 @@ def evaluate(
     """
     folder = Path(folder)
     ks = _check_pca_k(pca_k)
+    _check_subsample(max_queries, seed)
     methods = ([model_label(engine)] if engine is not None else []) + [pca_label(k) for k in ks]
     entries: list[ListEvaluation] = []
     shapes: dict[str, ShapeEvaluation] = {}
@@ -394,7 +407,7 @@ def evaluate(
             if name in absent:
                 continue
             if name not in shapes and name not in failures:
-                shape = read_shape(folder, name)
+                shape = read_shape(folder, name, finite_normals=False)
                 try:
                     shapes[name] = evaluate_shape(shape, engine, ks, max_queries, seed, threads)
                 except InputError as exc:

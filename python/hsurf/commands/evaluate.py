@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from ._argtypes import non_negative_int, positive_int
+from ._mode import resolve_mode
 
 NAME = "eval"
 HELP = "evaluate a model against PCA on a PCPNet-format folder and list files"
@@ -43,12 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PNG of the heat-map (default: SHAPE-errors.png)")
     parser.add_argument("--max-queries", type=positive_int, default=None, metavar="N",
                         help="evaluate at most N query points per shape (seeded subsample)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the query subsample")
+    parser.add_argument("--seed", type=non_negative_int, default=0,
+                        help="seed of the query subsample")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
 def _fail(message: str) -> int:
-    print(f"hsurf eval: error: {message}", file=sys.stderr)
+    print(f"hsurf: error: {message}", file=sys.stderr)
     return 2
 
 
@@ -59,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         evaluate,
         evaluate_shape,
         format_report,
+        needed_points,
         plot_pgp_curves,
         plot_shape_heatmap,
         write_json,
@@ -86,9 +89,19 @@ def run(args: argparse.Namespace) -> int:
         except PointCloudFileError as exc:
             return _fail(f"{option} {exc}")
 
-    engine = Engine(model=args.model, threads=args.threads, mode=args.mode,
+    engine = Engine(model=args.model, threads=args.threads, mode="per-point",
                     fast_smoothing=args.fast_smoothing,
                     fast_smoothing_min=args.fast_smoothing_min)
+    engine.mode = resolve_mode(args.mode, engine.has_fast_mode, args.quiet)
+    if args.heatmap is not None:  # a shape too small fails now, not after the evaluation
+        try:
+            shape = read_shape(args.folder, args.heatmap, finite_normals=False)
+        except PcpnetFormatError as exc:
+            return _fail(str(exc))
+        needed = needed_points(engine, args.pca_k)
+        if len(shape) < needed:
+            return _fail(f"--heatmap: {args.heatmap} has {len(shape)} points; evaluating "
+                         f"needs {needed}")
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     options = dict(engine=engine, pca_k=args.pca_k, max_queries=args.max_queries,
                    seed=args.seed, threads=args.threads)
@@ -110,10 +123,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.plot}")
     if args.heatmap is not None:
         output = heatmap_png
-        try:
-            shape = read_shape(args.folder, args.heatmap)
-        except PcpnetFormatError as exc:
-            return _fail(str(exc))
         evaluated = result.shapes.get(args.heatmap)
         if evaluated is None:
             evaluated = evaluate_shape(shape, **options)

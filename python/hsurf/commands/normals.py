@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ._argtypes import non_negative_int, positive_float, positive_int
+from ._mode import resolve_mode
 
 NAME = "normals"
 HELP = "estimate normals of a point-cloud file"
@@ -284,15 +285,8 @@ def _engine(args: argparse.Namespace):
 
 
 def _resolve_mode(args: argparse.Namespace, has_fast_mode: bool) -> str:
-    """'fast' or 'per-point'; --mode fast with a model without a point head notes its fallback."""
-    if args.mode == "fast" and not has_fast_mode:
-        if not args.quiet:
-            print("hsurf: note: this model has no patch-to-patch head; --fast runs per-point "
-                  "mode", file=sys.stderr)
-        return "per-point"
-    if args.mode == "auto":
-        return "fast" if has_fast_mode else "per-point"
-    return args.mode
+    """'fast' or 'per-point' (see _mode.resolve_mode)."""
+    return resolve_mode(args.mode, has_fast_mode, args.quiet)
 
 
 def _las_orientation(args: argparse.Namespace, what: str) -> str:

@@ -549,10 +549,18 @@ def model_from_checkpoint(path: str | os.PathLike[str],
     if weights == "average" and not has_average:
         raise InputError(f"{path} has no weight average (the run trained with ema_decay 0)")
     use_average = has_average and weights != "latest"
-    model = HSurfNet(ModelConfig.from_dict(state["model_config"]))
-    source = state["model_average"] if use_average else state["model"]
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v
-                           for k, v in source.items()})
+    key = "model_average" if use_average else "model"
+    try:
+        model = HSurfNet(ModelConfig.from_dict(state["model_config"]))
+        source = state[key]
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                               for k, v in source.items()})
+    except KeyError as exc:
+        raise InputError(f"{path}: a damaged hsurf checkpoint: it has no {exc}") from None
+    except (RuntimeError, TypeError, ValueError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path}: a damaged hsurf checkpoint: its {key!r} weights do not fit "
+                         f"its model configuration ({first})") from None
     model.eval()
     state["exported_weights"] = "average" if use_average else "latest"
     return model, state

@@ -128,20 +128,20 @@ def _load_table(path: Path, columns: int, integer: bool) -> np.ndarray:
     return table
 
 
-def read_vector_file(path: str | Path) -> np.ndarray:
+def read_vector_file(path: str | Path, finite: bool = True) -> np.ndarray:
     """Read a ``.xyz`` or ``.normals`` file into an (N, 3) float64 array.
 
     Raises:
         FileNotFoundError: if the file is missing.
-        PcpnetFormatError: for a line without exactly 3 numbers, a non-finite value or
-            an empty file.
+        PcpnetFormatError: for a line without exactly 3 numbers, a non-finite value (unless
+            `finite` is False: NaN rows, "nan nan nan", are then kept) or an empty file.
     """
     path = Path(path)
     _require_file(path)
     table = _load_table(path, 3, integer=False)
     if table.shape[0] == 0:
         raise PcpnetFormatError(path, None, "contains no rows")
-    finite = np.isfinite(table).all(axis=1)
+    finite = np.isfinite(table).all(axis=1) | (not finite)
     if not finite.all():
         row = int(np.flatnonzero(~finite)[0])
         raise PcpnetFormatError(path, _line_of_row(path, row), "non-finite value")
@@ -190,18 +190,22 @@ def read_list(path: str | Path) -> list[str]:
     return names
 
 
-def read_shape(folder: str | Path, name: str) -> Shape:
+def read_shape(folder: str | Path, name: str, finite_normals: bool = True) -> Shape:
     """Read shape ``name`` from ``folder``: points, normals and, if present, query indices.
+
+    With `finite_normals` False, non-finite normals are kept (an evaluation leaves their
+    points out, as it does zero normals); training needs them all finite.
 
     Raises:
         FileNotFoundError: if ``<name>.xyz`` or ``<name>.normals`` is missing.
-        PcpnetFormatError: for malformed content or when the two files differ in row count.
+        PcpnetFormatError: for malformed content, when the two files differ in row count, or
+            a ``<name>.pidx`` that is not a file.
     """
     folder = Path(folder)
     points_path = folder / f"{name}{POINTS_SUFFIX}"
     normals_path = folder / f"{name}{NORMALS_SUFFIX}"
     points = read_vector_file(points_path)
-    normals = read_vector_file(normals_path)
+    normals = read_vector_file(normals_path, finite=finite_normals)
     if normals.shape[0] != points.shape[0]:
         raise PcpnetFormatError(
             normals_path,
@@ -209,6 +213,8 @@ def read_shape(folder: str | Path, name: str) -> Shape:
             f"has {normals.shape[0]} rows but {points_path.name} has {points.shape[0]}",
         )
     indices_path = folder / f"{name}{QUERY_INDICES_SUFFIX}"
+    if indices_path.exists() and not indices_path.is_file():
+        raise PcpnetFormatError(indices_path, None, "is not a file")
     query_indices = (
         read_index_file(indices_path, points.shape[0]) if indices_path.is_file() else None
     )
