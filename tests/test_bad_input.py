@@ -326,8 +326,30 @@ def test_two_distinct_locations(engine):
 
 def test_tiny_and_huge_scales_give_the_same_normals(engine, sphere):
     reference = engine.estimate(sphere)
-    for scale in (1e-6, 1e6, 1e15):
+    for scale in (1e-10, 1e-6, 1e6, 1e15):
         assert angle_deg(engine.estimate(sphere * scale), reference).max() < 0.05
+        assert np.isfinite(hsurf.pca_normals(sphere * scale)).all()
+
+
+def test_extent_too_small_for_float32_distances_is_refused(engine, sphere):
+    """Below 1e-12 units squared float32 distances underflow (points would look coincident:
+    NaN rows, or silently wrong PCA normals): refused, naming the extent. Points that all
+    coincide are still fine (NaN rows)."""
+    for call in (engine.estimate, hsurf.pca_normals, hsurf.Cloud):
+        with pytest.raises(hsurf.InputError, match="the cloud spans only 2[.0-9]*e-20 units; at "
+                                                   "least 1e-12 is needed"):
+            call(sphere * 1e-20)
+    assert np.isnan(hsurf.pca_normals(np.ones((50, 3)))).all()
+
+
+def test_engine_options_set_later_and_progress_are_checked(fast_bytes, sphere):
+    fast = hsurf.Engine(fast_bytes, threads=1)
+    with pytest.raises(hsurf.InputError, match=f"fast_coverage = {M + 1} must be at most the "
+                                               f"model's point_normals .{M}."):
+        fast.fast_coverage = M + 1
+    fast.fast_coverage = M
+    with pytest.raises(hsurf.InputError, match="progress must be a callable"):
+        fast.estimate(sphere, progress=5)
 
 
 # --- huge coordinates ---------------------------------------------------------------------

@@ -133,13 +133,34 @@ def test_semicolons_quoted_names_and_a_byte_order_mark(tmp_path):
         hsurf.read(tmp_path / "decimal.csv")
 
 
+def test_named_columns_in_any_order_and_float32_points_read_back(tmp_path):
+    """A header may name x, y, z anywhere (time-first SBET exports, id columns): they become
+    the point, the rest attributes in file order; one x, y and z each is required. float32
+    points written as text read back to the same values."""
+    (tmp_path / "t.csv").write_text("time,X,y,z,nx,ny,nz\n7.5,1,2,3,0,0,1\n8.5,4,5,6,1,0,0\n")
+    points, attributes = hsurf.read(tmp_path / "t.csv")
+    np.testing.assert_array_equal(points, [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(attributes["time"], [7.5, 8.5])
+    np.testing.assert_array_equal(attributes["normals"], [[0, 0, 1], [1, 0, 0]])
+    assert set(attributes) == {"normals", "time"}
+    for header in ("a b c", "x x y z"):
+        (tmp_path / "bad.txt").write_text(f"{header}\n" + "1 2 3 4\n"[: 2 * len(header.split())])
+        with pytest.raises(PointCloudFileError, match="must name one x, one y and one z"):
+            hsurf.read(tmp_path / "bad.txt")
+    single = np.array([[654321.1, 4321987.5, 123.456], [1e-3, -2.5, 7.0]], dtype=np.float32)
+    for suffix in (".xyz", ".csv", ".pts"):
+        hsurf.write(tmp_path / f"f32{suffix}", single)
+        back, _ = hsurf.read(tmp_path / f"f32{suffix}")
+        np.testing.assert_array_equal(back, single.astype(np.float64), err_msg=suffix)
+
+
 def test_text_file_without_rows_reads_as_empty_without_a_warning(tmp_path):
     (tmp_path / "h.xyz").write_text("# no points yet\nx y z nx ny nz\n")
     (tmp_path / "abc.xyz").write_text("a b c\n")
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # NumPy's "input contained no data" must not leak out
         points, attributes = hsurf.read(tmp_path / "h.xyz")
-        with pytest.raises(PointCloudFileError, match="must be x y z"):
+        with pytest.raises(PointCloudFileError, match="must name one x, one y and one z"):
             hsurf.read(tmp_path / "abc.xyz")
     assert points.shape == (0, 3) and attributes["normals"].shape == (0, 3)
 
@@ -148,7 +169,7 @@ def test_text_file_without_rows_reads_as_empty_without_a_warning(tmp_path):
     ("3\n1 2 3\n4 5 6\n", "declares 3 points"),
     ("1 2 3\n4 5\n", "not a table of numbers"),
     ("1 2\n3 4\n", "at least 3 columns"),
-    ("a b c d\n1 2 3 4\n", "must be x y z"),
+    ("a b c d\n1 2 3 4\n", "must name one x, one y and one z"),
 ])
 def test_bad_text_files(tmp_path, content, message):
     (tmp_path / "bad.xyz").write_text(content)

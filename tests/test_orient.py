@@ -146,6 +146,24 @@ def test_bad_arguments_are_input_errors():
         orient_normals(pts, normals, viewpoint=(1, 2))
     with pytest.raises(hsurf.InputError, match="k must"):
         orient_normals(pts, normals, method="mst", k=0)
+    # Values that are not real numbers are named, not a bare NumPy error or a warning.
+    with pytest.raises(hsurf.InputError, match="viewpoint must be real numbers"):
+        orient_normals(pts, normals, viewpoint="abc")
+    with pytest.raises(hsurf.InputError, match="normals must be real numbers"):
+        orient_normals(pts, normals.astype(np.complex64))
+    with pytest.raises(hsurf.InputError, match="normals must be real numbers"):
+        orient_normals(pts, normals.astype(str))
+    with pytest.raises(hsurf.InputError, match="viewpoint must be real numbers"):
+        orient_normals(pts, normals, viewpoint=np.full((len(pts), 3), "a"))
+    infinite = normals.copy()
+    infinite[[3, 9]] = np.inf
+    with pytest.raises(hsurf.InputError, match="normals of 2 points are infinite .first: row 3"):
+        orient_normals(pts, infinite)
+    trajectory = hsurf.Trajectory([0.0, 1.0], [[0, 0, 0], [1, 0, 0]])
+    with pytest.raises(hsurf.InputError, match="times must be real numbers"):
+        orient_normals(pts, normals, viewpoint=trajectory, times=["t"] * len(pts))
+    with pytest.raises(hsurf.InputError, match="trajectory times must be real numbers"):
+        hsurf.Trajectory(["a", "b"], [[0, 0, 0], [1, 0, 0]])
 
 
 # --- MST ---------------------------------------------------------------------------------

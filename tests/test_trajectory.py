@@ -80,6 +80,12 @@ def test_read_from_files(tmp_path):
     with pytest.raises(PointCloudFileError, match="time_first.txt: its first column increases "
                                                   r"throughout .* is the time first"):
         hsurf.Trajectory.read(tmp_path / "time_first.txt")
+    # The fix the message suggests: a header naming the columns, time first.
+    np.savetxt(tmp_path / "time_first.csv", np.column_stack([times, wavy]), fmt="%.17g",
+               delimiter=",", header="time,x,y,z", comments="")
+    trajectory = hsurf.Trajectory.read(tmp_path / "time_first.csv")
+    np.testing.assert_array_equal(trajectory.times, times)
+    np.testing.assert_array_equal(trajectory.positions, wavy)
     (tmp_path / "one.txt").write_text("1 2 3 4\n")
     with pytest.raises(PointCloudFileError, match="one.txt: a trajectory needs at least 2"):
         hsurf.Trajectory.read(tmp_path / "one.txt")

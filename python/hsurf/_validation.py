@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from ._arrays import as_real
 from .errors import InputError
 from .trajectory import Trajectory
 
@@ -134,7 +135,7 @@ def as_indices(indices: object, count: int) -> np.ndarray:
 
 def as_viewpoint(viewpoint: object) -> np.ndarray:
     """A sensor position as (3,) float64; None means the origin."""
-    vp = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
+    vp = np.zeros(3) if viewpoint is None else as_real(viewpoint, "viewpoint")
     if vp.shape != (3,) or not np.isfinite(vp).all():
         raise InputError(f"viewpoint must be 3 finite numbers, got {viewpoint!r}")
     return vp

@@ -179,6 +179,10 @@ class Engine:
     def fast_coverage(self, value: int) -> None:
         if not is_int(value) or value < 1:
             raise InputError(f"fast_coverage must be a positive integer, not {value!r}")
+        model = getattr(self, "_model", None)  # None while __init__ sets the default
+        if model is not None and 0 < model.point_normals < value:
+            raise InputError(f"fast_coverage = {value} must be at most the model's "
+                             f"point_normals ({model.point_normals})")
         self._fast_coverage = int(value)
 
     @property
@@ -286,6 +290,9 @@ class Engine:
             n = array.shape[0]
             cloud = None
         queries = None if indices is None else as_indices(indices, n)
+        if progress is not None and not callable(progress):
+            raise InputError(f"progress must be a callable progress(done, total) or None, "
+                             f"not {progress!r}")
         if n == 0 or (queries is not None and queries.size == 0):
             return np.zeros((0, 3), dtype=np.float32)
         if n < self.patch_size:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._arrays import as_real
 from ._validation import as_points, as_viewpoint
 from .cloud import Cloud
 from .errors import InputError
@@ -68,14 +69,18 @@ def orient_normals(
         search (scipy.sparse.csgraph); no dense matrices.
     """
     pts = as_points(points)
-    nrm = np.array(normals, dtype=np.float32)  # a copy: the result
+    nrm = as_real(normals, "normals", np.float32)  # a copy: the result
     if nrm.shape != pts.shape:
         raise InputError(f"normals must have shape {pts.shape}, got {nrm.shape}")
+    infinite = np.isinf(nrm).any(axis=1)
+    if infinite.any():
+        raise InputError(f"normals of {int(infinite.sum())} points are infinite (first: row "
+                         f"{int(np.flatnonzero(infinite)[0])}); NaN rows mean unknown normals")
     if isinstance(viewpoint, Trajectory) != (times is not None):
         raise InputError("times go with a Trajectory viewpoint, and a Trajectory needs times")
     if method == "viewpoint":
         if isinstance(viewpoint, Trajectory):
-            stamps = np.asarray(times)
+            stamps = as_real(times, "times")
             if stamps.shape != (len(pts),):
                 raise InputError(f"times must have shape ({len(pts)},), got {stamps.shape}")
             viewpoint = viewpoint.positions_at(stamps)
@@ -105,7 +110,7 @@ def _viewpoints(viewpoint: object, n: int) -> np.ndarray:
     """(3,) or (n, 3) finite float64 sensor positions; InputError otherwise."""
     if viewpoint is None or np.ndim(viewpoint) != 2:  # type: ignore[arg-type]
         return as_viewpoint(viewpoint)
-    positions = np.asarray(viewpoint, dtype=np.float64)
+    positions = as_real(viewpoint, "viewpoint")
     if positions.shape != (n, 3):
         raise InputError(f"per-point viewpoints must have shape ({n}, 3), got {positions.shape}")
     bad = ~np.isfinite(positions).all(axis=1)

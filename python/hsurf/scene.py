@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points, check_memory_budget, is_int, viewpoint_for
+from ._validation import as_points, check_memory_budget, is_int, is_real, viewpoint_for
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
@@ -111,6 +111,7 @@ def estimate_tiled(
         docstring for the exactness rule.
     """
     budget = check_memory_budget(memory_budget_mb) * 2**20
+    _check_tile_size(tile_size)
     pts = as_points(points)
     if pts.dtype != np.float64:
         pts = pts.astype(np.float64)
@@ -201,6 +202,7 @@ def process_las(
     facing = Facing.of(orient, vp)
 
     budget = check_memory_budget(memory_budget_mb) * 2**20
+    _check_tile_size(tile_size)
     if chunk_points is not None and (not is_int(chunk_points) or chunk_points < 1):
         raise InputError(f"chunk_points must be a positive integer or None, not {chunk_points!r}")
     header = _read_header(laspy, src)
@@ -358,8 +360,7 @@ class _Tiling:
         tiny = max(float(span.max()), 1.0) * 1e-9
         span = np.maximum(span, tiny)
         if tile_size is not None:
-            if not tile_size > 0:
-                raise InputError(f"tile_size must be positive, not {tile_size!r}")
+            _check_tile_size(tile_size)
             cell = float(tile_size)
             if math.ceil(span[0] / cell) * math.ceil(span[1] / cell) > _MAX_CELLS:
                 raise InputError(f"tile_size {tile_size} gives more than {_MAX_CELLS} tiles")
@@ -918,6 +919,13 @@ class Facing:
         if self.trajectory is not None:  # the sensor at each point's time
             here = self.trajectory.positions_at(np.asarray(chunk.gps_time), what)
         return orient_normals(xyz, normals, method="viewpoint", viewpoint=here)
+
+
+def _check_tile_size(tile_size: object) -> None:
+    if tile_size is not None and not (is_real(tile_size) and math.isfinite(tile_size)
+                                      and tile_size > 0):
+        raise InputError(f"tile_size must be a positive finite number or None, not "
+                         f"{tile_size!r}")
 
 
 def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: int,

@@ -18,6 +18,7 @@ import os
 
 import numpy as np
 
+from ._arrays import as_real
 from .errors import InputError, PointCloudFileError
 
 #: Attribute names taken as the sample times of a trajectory file, or as the points' times.
@@ -47,8 +48,8 @@ class Trajectory:
     """
 
     def __init__(self, times: object, positions: object) -> None:
-        t = np.asarray(times, dtype=np.float64)
-        p = np.asarray(positions, dtype=np.float64)
+        t = as_real(times, "trajectory times")
+        p = as_real(positions, "trajectory positions")
         if t.ndim != 1 or len(t) < 2:
             raise InputError(f"a trajectory needs at least 2 samples (times of shape (M,)), got "
                              f"shape {t.shape}")
@@ -88,7 +89,7 @@ class Trajectory:
                 raise PointCloudFileError(
                     f"{path}: its first column increases throughout and its last does not: "
                     "is the time first (t x y z)? hsurf takes x y z t without a header; "
-                    "name the columns in a header line (e.g. time,x,y,z)") from None
+                    "name the columns in a header line (e.g. time,x,y,z), in any order") from None
         try:
             return cls(times, points)
         except InputError as exc:
@@ -120,7 +121,7 @@ class Trajectory:
     def positions_at(self, times: object, what: str = "the points") -> np.ndarray:
         """(N, 3) float64 sensor positions at the (N,) `times`, interpolated linearly;
         errors name `what` (the file the times come from)."""
-        t = np.asarray(times, dtype=np.float64)
+        t = as_real(times, "times")
         if t.ndim != 1:
             raise InputError(f"times must have shape (N,), got {t.shape}")
         self.check_times(t, what)

@@ -2,8 +2,9 @@
 
 Reading accepts whitespace-, comma- or semicolon-separated numbers, comment lines starting
 with ``#`` or ``//``, a first line holding the point count (Leica .pts; checked against the
-rows), and a first line of column names (``x y z nx ny nz intensity``, quoted or not; names
-become attribute names). A UTF-8 byte-order mark is skipped.
+rows), and a first line of column names (``x y z nx ny nz intensity``, quoted or not, in any
+order: the columns named x, y and z are the point; the other names become attribute names).
+A UTF-8 byte-order mark is skipped.
 Columns 3..5 become ``"normals"`` when named nx ny nz or when every row is a unit vector; the
 other extra columns become attributes (``column_3``, ... without names).
 
@@ -101,11 +102,25 @@ def read_xyz(path: Path) -> tuple[np.ndarray, Attributes]:
         raise PointCloudFileError(
             f"{path}: the header names {len(names)} columns but the rows have {data.shape[1]}"
         )
-    if names is not None and [n.lower() for n in names[:3]] != ["x", "y", "z"]:
-        raise PointCloudFileError(
-            f"{path}: the first three columns must be x y z, the header names {names[:3]}"
-        )
+    if names is not None:
+        data, names = _xyz_first(path, data, names)
     return split_table(data, names)
+
+
+def _xyz_first(path: Path, data: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[str]]:
+    """The table with the columns the header names x, y and z (any case) moved first, then
+    nx, ny, nz when named, the others after them in file order (``time,x,y,z`` becomes
+    ``x,y,z,time``)."""
+    lowered = [name.lower() for name in names]
+    if any(lowered.count(axis) != 1 for axis in "xyz"):
+        raise PointCloudFileError(
+            f"{path}: the header must name one x, one y and one z column, it names "
+            f"{', '.join(names[:8])}{' ...' if len(names) > 8 else ''}")
+    order = [lowered.index(axis) for axis in "xyz"]
+    if all(lowered.count(axis) == 1 for axis in ("nx", "ny", "nz")):  # normals next
+        order += [lowered.index(axis) for axis in ("nx", "ny", "nz")]
+    order += [i for i in range(len(names)) if i not in order]
+    return data[:, order], [names[i] for i in order]
 
 
 def write_xyz(
@@ -123,7 +138,8 @@ def write_xyz(
             handle.write(("," if suffix == ".csv" else " ").join(names) + "\n")
         for start in range(0, len(points), _CHUNK):
             rows = slice(start, start + _CHUNK)
-            columns = [points[rows, i] for i in range(3)]
+            # float64 text: float32 points read back (as float64) exactly too.
+            columns = [np.asarray(points[rows, i], dtype=np.float64) for i in range(3)]
             if normals is not None:
                 columns += [normals[rows, i] for i in range(3)]
             lines = text_rows(columns)
