@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import hsurf
-from hsurf import io
+from hsurf import cli, io
 from hsurf.errors import InputError, PointCloudFileError
 
 from conftest import shared_data
@@ -494,6 +494,62 @@ def test_damaged_laz_is_a_file_error(tmp_path):
             assert name in str(exc)
         else:  # the decoder may not notice flipped bytes; it must not make up points then
             assert name == "flipped.laz" and len(got) == len(points)
+
+
+def test_laz_decoder_panic_is_a_file_error_in_every_path(tmp_path, pca_model_bytes, capsys):
+    """A damaged LAZ chunk table makes lazrs panic (pyo3's PanicException, a BaseException):
+    one PointCloudFileError in hsurf.read, the out-of-core path and tiles (not retried, and
+    not a PicklingError), and a one-line CLI error."""
+    from hsurf.distributed import process_tiles
+    from hsurf.scene import process_las
+
+    laspy = pytest.importorskip("laspy")
+    laspy.read(shared_data("las", "autzen_trim.las")).write(tmp_path / "good.laz")
+    raw = bytearray((tmp_path / "good.laz").read_bytes())
+    with laspy.open(tmp_path / "good.laz") as reader:
+        start = reader.header.offset_to_point_data
+    table = struct.unpack_from("<q", raw, start)[0]
+    raw[table + 8: table + 40] = b"\xff" * 32  # chunk entries of absurd sizes
+    folder = tmp_path / "tiles"
+    folder.mkdir()
+    bad = folder / "bad.laz"
+    bad.write_bytes(bytes(raw))
+    message = "bad.laz: not a readable LAS/LAZ file: the LAZ decoder failed on damaged data"
+    with pytest.raises(PointCloudFileError, match=message):
+        hsurf.read(bad)
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    engine = hsurf.Engine(tmp_path / "m.onnx", threads=1)
+    with pytest.raises(PointCloudFileError, match=message):
+        process_las(bad, tmp_path / "o.las", engine)
+    summary = process_tiles(folder, tmp_path / "out", model=tmp_path / "m.onnx", workers=1)
+    (failure,) = summary.failed
+    assert failure.attempts == 1 and message in failure.error, failure.error
+    assert cli.main(["normals", str(bad), "-o", str(tmp_path / "c.las"), "--model",
+                     str(tmp_path / "m.onnx"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("hsurf: error: ") and message in err[-1]
+    assert "Traceback" not in "\n".join(err)
+    assert not (tmp_path / "o.las").exists() and not (tmp_path / "c.las").exists()
+
+
+def test_a_point_count_reaching_into_the_extended_records_is_refused(tmp_path):
+    """LAS 1.4 with an EVLR after the points: a header that declares more points than lie
+    before the EVLR passed the file-size check and read the EVLR's bytes as points."""
+    laspy = pytest.importorskip("laspy")
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.evlrs = laspy.vlrs.vlrlist.VLRList([laspy.VLR(
+        user_id="test", record_id=1, description="", record_data=bytes(40_000))])
+    las = laspy.LasData(header)
+    gen = np.random.default_rng(0)
+    las.x, las.y, las.z = gen.uniform(0, 30, (3, 3000))
+    las.write(tmp_path / "ok.las")
+    raw = bytearray((tmp_path / "ok.las").read_bytes())
+    assert len(hsurf.read(tmp_path / "ok.las")[0]) == 3000
+    struct.pack_into("<Q", raw, 247, 3500)  # the 64-bit point count
+    (tmp_path / "lying.las").write_bytes(bytes(raw))
+    with pytest.raises(PointCloudFileError, match="lying.las: lying header: it declares 3500 "
+                                                  "points .* its extended records begin"):
+        hsurf.read(tmp_path / "lying.las")
 
 
 def test_out_of_range_integers_and_garbled_npy_headers(tmp_path):

@@ -435,7 +435,7 @@ def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFail
     for path in paths:
         try:
             las_io.check_record_counts(path)
-            with laspy.open(path) as reader:
+            with las_io.panics_as_errors(path), laspy.open(path) as reader:
                 header = reader.header
                 # A truncated uncompressed file fails here, not in its neighbours' tasks.
                 las_io.check_point_data(path, header)

@@ -814,7 +814,7 @@ def _import_laspy() -> ModuleType:
 def _read_header(laspy: ModuleType, path: Path) -> Any:
     las_io.check_record_counts(path)
     try:
-        with laspy.open(path) as reader:
+        with las_io.panics_as_errors(path), laspy.open(path) as reader:
             las_io.check_point_data(path, reader.header)
             return copy.deepcopy(reader.header)
     except las_io.read_errors(laspy) as exc:
@@ -824,11 +824,12 @@ def _read_header(laspy: ModuleType, path: Path) -> Any:
 
 
 def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
-    try:
-        with laspy.open(path) as reader:
-            yield from reader.chunk_iterator(chunk_points)
-    except las_io.read_errors(laspy) as exc:
-        raise las_io.unreadable(path, exc) from exc
+    with las_io.panics_as_errors(path):
+        try:
+            with laspy.open(path) as reader:
+                yield from reader.chunk_iterator(chunk_points)
+        except las_io.read_errors(laspy) as exc:
+            raise las_io.unreadable(path, exc) from exc
 
 
 def _spill_coordinates(laspy: ModuleType, src: Path, coords: Path, chunk_points: int,

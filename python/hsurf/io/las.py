@@ -24,9 +24,11 @@ intensity.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,6 +73,26 @@ _VLR_HEADER_BYTES = 54
 _EVLR_HEADER_BYTES = 60
 
 
+def is_backend_panic(exc: BaseException) -> bool:
+    """Whether `exc` is a Rust panic of the LAZ backend (lazrs, through pyo3), which some
+    damaged LAZ files cause: pyo3's PanicException derives from BaseException, and its module
+    cannot be imported, so it is known by name."""
+    kind = type(exc)
+    return kind.__name__ == "PanicException" and kind.__module__ == "pyo3_runtime"
+
+
+@contextlib.contextmanager
+def panics_as_errors(path: Path) -> Iterator[None]:
+    """Within it, a panic of the LAZ backend becomes the PointCloudFileError of an unreadable
+    `path` (which, unlike the panic, also crosses process boundaries)."""
+    try:
+        yield
+    except BaseException as exc:
+        if is_backend_panic(exc):
+            raise unreadable(path, exc) from None
+        raise
+
+
 def read_errors(laspy: Any) -> tuple[type[BaseException], ...]:
     """What laspy and its LAZ backend raise on a damaged file."""
     return (laspy.errors.LaspyException, *READ_ERRORS)
@@ -100,7 +122,9 @@ def check_record_counts(path: Path) -> None:
 
 
 def check_point_data(path: Path, header: Any) -> None:
-    """Refuses an uncompressed file shorter than the points its header declares."""
+    """Refuses an uncompressed file shorter than the points its header declares, counting
+    only the bytes before its extended records (LAS 1.4 EVLRs) and internal waveform data
+    (LAS 1.3+), which would otherwise be read as points."""
     if header.are_points_compressed:
         return
     declared = int(header.point_count)
@@ -111,6 +135,16 @@ def check_point_data(path: Path, header: Any) -> None:
             f"{path}: truncated or lying header: it declares {declared} points "
             f"({need} bytes with the header) but the file has {size} bytes"
         )
+    after = [(int(getattr(header, "start_of_first_evlr", 0) or 0), "extended records")
+             if int(getattr(header, "number_of_evlrs", 0) or 0) else (0, "")]
+    if header.global_encoding.waveform_data_packets_internal:
+        after.append((int(getattr(header, "start_of_waveform_data_packet_record", 0) or 0),
+                      "waveform data"))
+    for start, what in after:
+        if header.offset_to_point_data <= start < need:
+            raise PointCloudFileError(
+                f"{path}: lying header: it declares {declared} points ({need} bytes with the "
+                f"header) but its {what} begin at byte {start}")
 
 
 def check_laz_backend(path: Path) -> None:
@@ -129,6 +163,9 @@ def check_laz_backend(path: Path) -> None:
 
 def unreadable(path: Path, exc: BaseException) -> PointCloudFileError:
     """The error for a file that laspy cannot read (one wording for every LAS/LAZ path)."""
+    if is_backend_panic(exc):
+        return PointCloudFileError(f"{path}: not a readable LAS/LAZ file: the LAZ decoder "
+                                   f"failed on damaged data ({exc})")
     return PointCloudFileError(f"{path}: not a readable LAS/LAZ file: {exc}")
 
 
@@ -139,7 +176,7 @@ def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     declared = "?"
     check_record_counts(path)
     try:
-        with laspy.open(str(path)) as reader:
+        with panics_as_errors(path), laspy.open(str(path)) as reader:
             header = reader.header
             declared = str(int(header.point_count))
             check_point_data(path, header)
