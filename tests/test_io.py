@@ -532,6 +532,108 @@ def test_laz_decoder_panic_is_a_file_error_in_every_path(tmp_path, pca_model_byt
     assert not (tmp_path / "o.las").exists() and not (tmp_path / "c.las").exists()
 
 
+def _las_with_extras(path, laspy, point_format=6, normals_type=None, n=3000):
+    """A small LAS 1.4 file with no_data-marked extra bytes, a 3-element array of three
+    scales and, with `normals_type`, NormalX/Y/Z of that type already there."""
+    header = laspy.LasHeader(point_format=point_format, version="1.4")
+    params = [laspy.ExtraBytesParams("height", "f8", no_data=[-9999.0]),
+              laspy.ExtraBytesParams("count", "u2", no_data=[65535]),
+              laspy.ExtraBytesParams("triple", "3i2", scales=[0.1, 0.2, 0.5],
+                                     offsets=[0.0, 0.0, 0.0])]
+    if normals_type is not None:
+        params += [laspy.ExtraBytesParams(name, normals_type) for name in
+                   ("NormalX", "NormalY", "NormalZ")]
+    header.add_extra_dims(params)
+    record = laspy.ScaleAwarePointRecord.zeros(n, header=header)
+    gen = np.random.default_rng(0)
+    for axis in "XYZ":
+        record.array[axis] = gen.integers(0, 3000, n)
+    record.array["height"] = np.where(np.arange(n) % 5 == 0, -9999.0, 1.0)
+    record.array["count"] = np.where(np.arange(n) % 5 == 0, 65535, 3)
+    record.array["triple"] = 20000
+    laspy.LasData(header, record).write(path)
+    return record
+
+
+def _descriptors(path, laspy):
+    vlr = laspy.read(path).header.vlrs.get("ExtraBytesVlr")[0]
+    return {item.name: bytes(item) for item in vlr.extra_bytes_structs}
+
+
+def test_las_extra_bytes_survive_normals_in_every_path(tmp_path, pca_model_bytes):
+    """Adding the normal dimensions keeps the others' Extra Bytes descriptors (no_data, min,
+    max) bit for bit; integer NormalX/Y/Z are replaced by float32 ones instead of truncating
+    the normals to 0; an extra dimension of elements with different scales comes back
+    unchanged through hsurf.read and hsurf.write."""
+    from hsurf.scene import process_las
+
+    laspy = pytest.importorskip("laspy")
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    engine = hsurf.Engine(tmp_path / "m.onnx", threads=1)
+    source = tmp_path / "in.las"
+    record = _las_with_extras(source, laspy, normals_type="i2")
+    before = _descriptors(source, laspy)
+    points, attributes = hsurf.read(source)
+    hsurf.write(tmp_path / "same.las", points, attributes=attributes)
+    outputs = {"same.las": None}
+    normals = np.tile(np.float32([0.6, 0.0, 0.8]), (len(points), 1))
+    hsurf.write(tmp_path / "api.las", points, normals, attributes)
+    outputs["api.las"] = normals
+    for name in ("scene.las", "scene.laz"):
+        process_las(source, tmp_path / name, engine)
+        outputs[name] = True
+    for name, expect in outputs.items():
+        back = laspy.read(tmp_path / name)
+        for field in ("height", "count", "triple", "X", "Y", "Z"):
+            np.testing.assert_array_equal(back.points.array[field], record.array[field],
+                                          err_msg=f"{name}: {field}")
+        got = _descriptors(tmp_path / name, laspy)
+        for dim in (b"height", b"count", b"triple"):
+            assert got[dim] == before[dim], (name, dim)
+        if expect is None:
+            continue
+        stored = np.column_stack([np.asarray(back[d]) for d in ("NormalX", "NormalY",
+                                                                 "NormalZ")])
+        assert back.point_format.dimension_by_name("NormalX").dtype == np.float32, name
+        np.testing.assert_allclose(np.linalg.norm(stored, axis=1), 1.0, rtol=1e-5,
+                                   err_msg=name)
+        if isinstance(expect, np.ndarray):
+            np.testing.assert_array_equal(stored, expect)
+
+
+def test_laz_of_point_formats_9_and_10_with_scanner_channels_is_refused(tmp_path,
+                                                                        pca_model_bytes):
+    """lazrs garbles the wave packet fields of formats 9/10 when a scanner channel is not 0:
+    refused before any work (.las is fine, and so is channel 0 only)."""
+    from hsurf.scene import process_las
+
+    laspy = pytest.importorskip("laspy")
+    (tmp_path / "m.onnx").write_bytes(pca_model_bytes(16))
+    engine = hsurf.Engine(tmp_path / "m.onnx", threads=1)
+    header = laspy.LasHeader(point_format=10, version="1.4")
+    record = laspy.ScaleAwarePointRecord.zeros(2000, header=header)
+    gen = np.random.default_rng(1)
+    for axis in "XYZ":
+        record.array[axis] = gen.integers(0, 3000, 2000)
+    las = laspy.LasData(header, record)
+    las.write(tmp_path / "channel0.las")
+    las.scanner_channel = np.arange(2000) % 2
+    las.write(tmp_path / "channels.las")
+    calls = []
+    with pytest.raises(PointCloudFileError, match="o.laz: LAZ output of point format 10 with "
+                                                  "scanner channels other than 0"):
+        process_las(tmp_path / "channels.las", tmp_path / "o.laz", engine,
+                    progress=lambda done, total: calls.append(done))
+    assert not calls and not (tmp_path / "o.laz").exists()
+    points, attributes = hsurf.read(tmp_path / "channels.las")
+    with pytest.raises(InputError, match="would lose its wave packet fields"):
+        hsurf.write(tmp_path / "w.laz", points, attributes=attributes)
+    assert not list(tmp_path.glob("w*"))
+    process_las(tmp_path / "channels.las", tmp_path / "o.las", engine)
+    process_las(tmp_path / "channel0.las", tmp_path / "o0.laz", engine)
+    assert laspy.read(tmp_path / "o0.laz").header.point_count == 2000
+
+
 def test_a_point_count_reaching_into_the_extended_records_is_refused(tmp_path):
     """LAS 1.4 with an EVLR after the points: a header that declares more points than lie
     before the EVLR passed the file-size check and read the EVLR's bytes as points."""

@@ -221,6 +221,9 @@ def process_las(
     chunk_points, chunk_bytes = io_chunks(budget, int(header.point_format.size), chunk_points)
     limit = _cloud_limit(engine, budget - chunk_bytes)
     block = _block_bytes(budget)
+    if dst.suffix.lower() == ".laz" and header.point_format.id in (9, 10):
+        for chunk in _chunks(laspy, src, chunk_points):  # before any work, not at the end
+            las_io.check_laz_waveforms(header.point_format.id, chunk.scanner_channel, dst)
 
     try:
         work = Path(tempfile.mkdtemp(prefix=temporary_prefix(dst.name), suffix=".hsurf-tiles",
@@ -935,11 +938,12 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
     oriented as `facing` says when given."""
     header = _read_header(laspy, src)
     evlrs = header.evlrs if header.version.minor >= 4 and header.evlrs else None
-    present = set(header.point_format.extra_dimension_names)
+    unfit = las_io.unfit_normal_dimensions(header)  # integers: replaced by float32
+    present = set(header.point_format.extra_dimension_names) - set(unfit)
     missing = [name for name in NORMAL_DIMENSIONS if name not in present]
     if missing:
-        header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=np.float32)
-                               for name in missing])
+        las_io.edit_extra_dims(header, remove=unfit, add=[
+            laspy.ExtraBytesParams(name=name, type=np.float32) for name in missing])
     compress = dst.suffix.lower() == ".laz"
     with atomic_output(dst) as tmp, open(normals_file, "rb") as nf:
         with laspy.open(tmp, mode="w", header=header, do_compress=compress) as writer:
@@ -949,6 +953,9 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 normals = _read_normals(nf, done, m)
                 if facing is not None:
                     normals = facing.apply(normals, chunk, str(src))
+                if compress and header.point_format.id in (9, 10):
+                    las_io.check_laz_waveforms(header.point_format.id, chunk.scanner_channel,
+                                               dst)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:
                     out.array[name] = chunk.array[name]

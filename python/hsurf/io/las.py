@@ -147,6 +147,54 @@ def check_point_data(path: Path, header: Any) -> None:
                 f"header) but its {what} begin at byte {start}")
 
 
+def edit_extra_dims(header: Any, add: list[Any] | tuple = (), remove: list[str] | tuple = ()
+                    ) -> None:
+    """Removes the extra dimensions named in `remove` from `header` and adds `add`
+    (ExtraBytesParams), keeping the other dimensions' Extra Bytes descriptors as the file had
+    them: laspy rebuilds that VLR from its own dimension info, which drops their no_data,
+    min, max and option bits."""
+    kept = {}
+    for vlr in header.vlrs.get("ExtraBytesVlr"):
+        for item in vlr.extra_bytes_structs:
+            kept[item.name] = type(item).from_buffer_copy(bytes(item))
+    if remove:
+        header.remove_extra_dims(list(remove))
+    if add:
+        header.add_extra_dims(list(add))
+    for vlr in header.vlrs.get("ExtraBytesVlr"):
+        structs = vlr.extra_bytes_structs
+        for i, item in enumerate(structs):
+            old = kept.get(item.name)
+            if old is not None and old.data_type == item.data_type:
+                structs[i] = old
+
+
+def check_laz_waveforms(point_format_id: int, scanner_channel: Any,
+                        path: Path | None = None) -> None:
+    """Refuses LAZ output of point formats 9 and 10 with a scanner channel other than 0: the
+    lazrs encoder (0.8) then garbles the wave packet fields (wavepacket_offset,
+    return_point_wave_location, x_t, y_t, z_t) without an error. PointCloudFileError naming
+    `path`, or InputError without one (a writer given a temporary path)."""
+    if point_format_id not in (9, 10) or not np.any(np.asarray(scanner_channel) != 0):
+        return
+    message = (f"LAZ output of point format {point_format_id} with scanner channels other "
+               "than 0 would lose its wave packet fields (a defect of the lazrs encoder); "
+               "write .las instead")
+    if path is None:
+        raise InputError(message)
+    raise PointCloudFileError(f"{path}: {message}")
+
+
+def unfit_normal_dimensions(header: Any) -> list[str]:
+    """The NormalX/Y/Z dimensions of `header` that cannot hold unit normals (integer types):
+    writers replace them by float32 ones."""
+    import laspy
+
+    fmt = header.point_format
+    return [name for name in NORMAL_DIMENSIONS if name in fmt.dimension_names
+            and fmt.dimension_by_name(name).kind != laspy.DimensionKind.FloatingPoint]
+
+
 def check_laz_backend(path: Path) -> None:
     """Refuses, before any work, a .laz `path` to write when laspy has no LAZ backend
     (lazrs or laszip); hsurf depends on lazrs, so only a broken install lacks one."""
@@ -274,6 +322,20 @@ def _normalised_intensity(attributes: Attributes, n: int) -> Attributes:
     return {**attributes, "intensity": np.clip(np.round(scaled), 0, 65535).astype(np.uint16)}
 
 
+def _raw_values(name: str, values: np.ndarray, info: Any) -> np.ndarray:
+    """The stored integers of a scaled extra dimension of several elements, each element by
+    its own scale and offset (laspy's setter checks every element against the first's
+    range, so an unchanged array whose elements have different scales did not fit)."""
+    raw = np.round((np.asarray(values, dtype=np.float64) - info.offsets) / info.scales)
+    dtype = np.dtype(info.dtype.base)
+    limits = np.iinfo(dtype)
+    if raw.size and not (np.isfinite(raw).all() and raw.min() >= limits.min
+                         and raw.max() <= limits.max):
+        raise ValueError(f"values of {name!r} do not fit its {dtype} storage after its scales "
+                         f"{list(info.scales)} and offsets {list(info.offsets)}")
+    return raw.astype(dtype)
+
+
 def _new_header(points: np.ndarray, attributes: Attributes):
     import laspy
 
@@ -326,6 +388,8 @@ def write_las(
         attributes = _normalised_intensity(attributes, n)
     header = copy.deepcopy(source.header) if source is not None else _new_header(points,
                                                                                  attributes)
+    if normals is not None:  # integer NormalX/Y/Z would truncate the normals: float32 ones
+        edit_extra_dims(header, remove=unfit_normal_dimensions(header))
     fmt = header.point_format
     existing = {d.name: d for d in fmt.dimensions}
     lowered = {name.lower() for name in existing}
@@ -351,7 +415,7 @@ def write_las(
         assign += [(dim, normals[:, i]) for i, dim in enumerate(NORMAL_DIMENSIONS)
                    if dim in existing]
     if extras:
-        header.add_extra_dims([params for _, _, params in extras])
+        edit_extra_dims(header, add=[params for _, _, params in extras])
     counts = _quantise(points, header.scales, header.offsets)
     if counts is None:
         header.offsets = np.floor((points.min(axis=0) + points.max(axis=0)) / 2)
@@ -367,11 +431,18 @@ def write_las(
             record.array[field] = source.record.array[field]
     try:
         for name, values in assign + [(name, values) for name, values, _ in extras]:
-            record[name] = values
+            info = header.point_format.dimension_by_name(name)
+            if (info.scales is not None and not info.is_standard and info.num_elements > 1
+                    and np.dtype(info.dtype.base).kind in "iu"):
+                record.array[name] = _raw_values(name, values, info)
+            else:
+                record[name] = values
     except (ValueError, OverflowError, TypeError) as exc:
         raise InputError(f"cannot store attribute {name!r} in the LAS file: {exc}") from exc
     for i, axis in enumerate("XYZ"):
         record.array[axis] = counts[:, i]
+    if compress and fmt.id in (9, 10):
+        check_laz_waveforms(fmt.id, record["scanner_channel"])
     las = laspy.LasData(header=header, points=record)
     try:
         with open(path, "wb") as handle:
