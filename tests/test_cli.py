@@ -384,6 +384,82 @@ def test_bad_options(tmp_path, model, sphere, capsys):
     assert "expected X,Y,Z" in capsys.readouterr().err
 
 
+def test_paths_the_system_refuses_and_empty_paths(tmp_path, model, sphere, capsys):
+    """A name longer than the file system allows is a one-line error (exit 2), not an
+    OSError traceback; an empty path (an unset shell variable) is refused, where it would
+    have meant a tiles run over the working folder."""
+    long_name = "a" * 300 + ".ply"
+    assert run("normals", sphere[0], "-o", tmp_path / long_name, "--model", model) == 2
+    assert "File name too long" in error_line(capsys)
+    assert run("normals", tmp_path / long_name, "-o", tmp_path / "o.ply", "--model",
+               model) == 2
+    assert "File name too long" in error_line(capsys)
+    for argv in (["normals", "", "-o", tmp_path / "o.ply"],
+                 ["normals", sphere[0], "-o", ""],
+                 ["normals", sphere[0], "-o", tmp_path / "o.ply", "--viewpoint", "1_0,2,3"]):
+        with pytest.raises(SystemExit) as stop:
+            run(*argv, "--model", model)
+        assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "an empty path" in err and "expected X,Y,Z" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx", "sphere.xyz"]
+
+
+def test_output_through_a_link_replaces_the_file_it_names(tmp_path, model, sphere):
+    """-o naming a symbolic link (also in place, the input through the same link): the
+    linked file gets the normals and the link stays a link."""
+    data = tmp_path / "data"
+    data.mkdir()
+    hsurf.write(data / "scan.ply", sphere[1])
+    (tmp_path / "scan.ply").symlink_to(data / "scan.ply")
+    assert run("normals", tmp_path / "scan.ply", "-o", tmp_path / "scan.ply", "--model",
+               model, "--quiet") == 0
+    assert (tmp_path / "scan.ply").is_symlink()
+    _, attributes = hsurf.read(data / "scan.ply")
+    assert attributes["normals"].shape == (2000, 3)
+    las = shared_data("las", "simple.las")
+    (data / "s.las").write_bytes(las.read_bytes())
+    (tmp_path / "s.las").symlink_to(data / "s.las")
+    assert run("normals", tmp_path / "s.las", "-o", tmp_path / "s.las", "--model", model,
+               "--quiet") == 0
+    assert (tmp_path / "s.las").is_symlink()
+    assert "normals" in hsurf.read(data / "s.las")[1]
+    assert sorted(p.name for p in data.iterdir()) == ["s.las", "scan.ply"]
+
+
+def test_full_disk_in_las_to_las_is_a_one_line_error(tmp_path, model):
+    """The out-of-core run's own temporary files on a full disk (a file size limit stands in
+    for it): one line naming the output, nothing left behind."""
+    import resource
+    import signal
+
+    src = tmp_path / "in.las"
+    src.write_bytes(shared_data("las", "simple.las").read_bytes())
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (8192, resource.RLIM_INFINITY))
+
+    done = subprocess.run(
+        [sys.executable, "-m", "hsurf", "normals", str(src), "-o", str(out / "o.las"),
+         "--model", str(model), "--quiet"],
+        capture_output=True, text=True, preexec_fn=limit, timeout=300)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr
+    assert lines[0].startswith("hsurf: error: ") and "o.las: the run's temporary files" in \
+        lines[0], lines[0]
+    assert not list(out.iterdir())
+
+
+def test_a_huge_memory_budget_is_not_allocated_up_front(tmp_path, model, capsys):
+    src = shared_data("las", "simple.las")
+    for budget in ("1000000", "1e20"):
+        assert run("normals", src, "-o", tmp_path / "o.las", "--model", model, "--quiet",
+                   "--memory-budget", budget) == 0
+
+
 def test_exit_codes_from_a_real_process(tmp_path, model):
     result = subprocess.run(
         [sys.executable, "-m", "hsurf", "normals", str(tmp_path / "gone.las"), "-o",

@@ -59,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     except HsurfError as exc:
         print(f"hsurf: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the system refused a path (too long a name, no permission...)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"hsurf: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except _Terminated:
         print("hsurf: terminated", file=sys.stderr)
         return 143  # 128 + SIGTERM, as the shell reports a process killed by it

@@ -262,6 +262,11 @@ def process_las(
         _write_las(laspy, src, dst, normals_file, n, chunk_points, facing)
         return SceneSummary(n, runner.tiles_done, runner.recomputed,
                             time.perf_counter() - start_time)
+    except OSError as exc:  # the run's own files (reading src and writing dst say so already)
+        if isinstance(exc, PointCloudFileError):
+            raise
+        raise PointCloudFileError(f"{dst}: the run's temporary files in {folder} could not be "
+                                  f"written or read: {exc.strerror or exc} (a full disk?)") from exc
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -320,8 +325,9 @@ def _cloud_limit(engine: Engine, budget_bytes: float, strict: bool = True) -> in
 
 
 def _block_bytes(budget_bytes: float) -> int:
-    """Bytes for one read, kNN or write block: a small share of the budget."""
-    return int(max(1 << 20, budget_bytes // _BLOCK_SHARE))
+    """Bytes for one read, kNN or write block: a small share of the budget, 1 to 256 MiB (a
+    larger block reads no faster, and a huge budget must not allocate by itself)."""
+    return int(min(max(1 << 20, budget_bytes // _BLOCK_SHARE), 1 << 28))
 
 
 def _check_count(engine: Engine, n: int, source: Path | None = None) -> None:

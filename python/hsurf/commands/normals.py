@@ -28,9 +28,16 @@ HELP = "estimate normals of a point-cloud file"
 ORIENTATIONS = ("none", "viewpoint", "mst", "up")
 
 
+def _path(text: str) -> Path:
+    """A path argument; an empty one (an unset shell variable) would mean the working folder."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path (an unset shell variable?)")
+    return Path(text)
+
+
 def _viewpoint(text: str) -> np.ndarray:
-    try:
-        values = [float(v) for v in text.split(",")]
+    try:  # float() would take "1_0" as 10
+        values = [] if "_" in text else [float(v) for v in text.split(",")]
     except ValueError:
         values = []
     if len(values) != 3 or not np.isfinite(values).all():
@@ -47,11 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         MODES,
     )
 
-    parser.add_argument("input", type=Path, nargs="+",
+    parser.add_argument("input", type=_path, nargs="+",
                         help="point cloud: .xyz .txt .pts .csv .ply .las .laz .pcd .npy .bin "
                              ".e57; "
                              "or LAS/LAZ tiles: several files, folders or quoted glob patterns")
-    parser.add_argument("-o", "--output", type=Path, required=True,
+    parser.add_argument("-o", "--output", type=_path, required=True,
                         help="result with normals: .ply .las .laz .pcd .e57 .xyz .txt .npy; for "
                              "tiles, the output folder")
     parser.add_argument("--model", type=Path, default=None,

@@ -43,10 +43,16 @@ def no_folder(path: Path, folder: Path) -> PointCloudFileError:
     return PointCloudFileError(f"{path}: the output folder {folder} {what}")
 
 
+def _through_links(path: Path) -> Path:
+    """The file a symbolic link at `path` names (so that writing replaces it, not the link,
+    as editors and cp do); `path` itself otherwise."""
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
 def check_destination(path: str | os.PathLike[str]) -> None:
     """Checks before any work that a file can be written at `path`: its folder exists and a
     file can be created in it, and `path` is not a folder. Raises PointCloudFileError."""
-    path = Path(path)
+    path = _through_links(Path(path))
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise no_folder(path, folder)
@@ -65,9 +71,10 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
 
     On any exception (KeyboardInterrupt included) the temporary file is removed and `path` is
     left as it was. The temporary name keeps the target's suffix (writers choose by it). The
-    result gets the permissions of a newly created file (0666 less the umask).
+    result gets the permissions of a newly created file (0666 less the umask). A symbolic
+    link at `path` is followed: the file it names is replaced, and the link stays.
     """
-    path = Path(path)
+    path = _through_links(Path(path))
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise no_folder(path, folder)
