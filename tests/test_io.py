@@ -154,6 +154,58 @@ def test_named_columns_in_any_order_and_float32_points_read_back(tmp_path):
         np.testing.assert_array_equal(back, single.astype(np.float64), err_msg=suffix)
 
 
+def test_file_fields_named_like_hsurf_metadata_stay_data(tmp_path):
+    """A field whose name starts with an underscore (hsurf's metadata namespace) is read as
+    field_<name>: a CSV column "_las" no longer crashes the LAS writer, a PLY property
+    "_hidden" is no longer dropped, "_pcd_size" no longer breaks PCD. A LAS dimension "_q"
+    goes back into "_q" (not a second dimension); a header naming a column twice keeps both."""
+    laspy = pytest.importorskip("laspy")
+    rows = "\n".join(f"{i},{i % 7},{i % 5},{i % 3}" for i in range(50))
+    for name, out in (("_las", "o.las"), ("_pcd_size", "o.pcd"), ("_viewpoint", "o.ply"),
+                      ("_hidden", "o.npy")):
+        (tmp_path / "t.csv").write_text(f"x,y,z,{name}\n{rows}\n")
+        points, attributes = hsurf.read(tmp_path / "t.csv")
+        np.testing.assert_array_equal(attributes["field" + name], np.arange(50) % 3)
+        hsurf.write(tmp_path / out, points, attributes=attributes)
+        if out != "o.npy":  # (N, 3) arrays hold no attributes
+            _, back = hsurf.read(tmp_path / out)
+            np.testing.assert_array_equal(back["field" + name], np.arange(50) % 3, err_msg=out)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims([laspy.ExtraBytesParams("_q", "u2")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.arange(50.0), np.arange(50.0) % 7, np.zeros(50)
+    las["_q"] = np.arange(50, dtype=np.uint16)
+    las.write(tmp_path / "q.las")
+    points, attributes = hsurf.read(tmp_path / "q.las")
+    attributes["field_q"] = attributes["field_q"] + 1  # an edit goes back into "_q"
+    hsurf.write(tmp_path / "q2.las", points, attributes=attributes)
+    back = laspy.read(tmp_path / "q2.las")
+    assert list(back.point_format.extra_dimension_names) == ["_q"]
+    np.testing.assert_array_equal(back["_q"], np.arange(1, 51))
+    (tmp_path / "twice.csv").write_text("x,y,z,a,a\n1,2,3,4,5\n")
+    _, attributes = hsurf.read(tmp_path / "twice.csv")
+    assert attributes["a"][0] == 4 and attributes["a_4"][0] == 5
+
+
+def test_attribute_names_any_format_can_hold(tmp_path):
+    """Names a format cannot hold as they are are written under names it can, none dropped:
+    non-ASCII and spaces become "_" (PLY, PCD), LAS's 32 characters stay unique, and two
+    names that become the same get a suffix."""
+    pytest.importorskip("laspy")
+    points = np.random.default_rng(0).normal(size=(40, 3))
+    long = "quality_of_return_measurement_pass_"
+    attributes = {"température": np.arange(40.0), "a b": np.ones(40), "a_b": np.zeros(40),
+                  long + "one": np.full(40, 1.0), long + "two": np.full(40, 2.0)}
+    cut = ["quality_of_return_measurement_pa", "quality_of_return_measurement__2"]
+    for suffix in (".ply", ".pcd", ".las"):
+        hsurf.write(tmp_path / f"n{suffix}", points, attributes=attributes)
+        _, back = hsurf.read(tmp_path / f"n{suffix}")
+        names = ["temp_rature", "a_b", "a_b_2"] + (
+            cut if suffix == ".las" else [long + "one", long + "two"])
+        values = [float(back[name][1]) for name in names]
+        assert values == [1.0, 1.0, 0.0, 1.0, 2.0], (suffix, sorted(back))
+
+
 def test_text_file_without_rows_reads_as_empty_without_a_warning(tmp_path):
     (tmp_path / "h.xyz").write_text("# no points yet\nx y z nx ny nz\n")
     (tmp_path / "abc.xyz").write_text("a b c\n")

@@ -6,7 +6,8 @@ Attribute conventions (every reader and writer follows them):
   NormalX/Y/Z, columns 3..5 of a text or .npy table when they are unit vectors). A writer
   stores the `normals` argument, or this attribute when the argument is None.
 - Other names without a leading underscore: per-point arrays, (N,) or (N, k), under the
-  file's own field names (``intensity``, ``red``, ``classification``, ``curvature``, ...).
+  file's own field names (``intensity``, ``red``, ``classification``, ``curvature``, ...; a
+  field whose name starts with an underscore gets the prefix ``field``: ``field_hidden``).
 - Names with a leading underscore are reserved metadata, not per-point arrays: ``"_las"`` (a
   :class:`hsurf.io.las.LasSource`), ``"_viewpoint"`` ((3,) float64 sensor position stated by
   the file), ``"_scan_origins"`` ((S, 3) float64 scanner positions of an E57 file of several
@@ -67,6 +68,33 @@ def intensity_limits(attributes: Attributes) -> tuple[float, float] | None:
 def is_reserved(name: str) -> bool:
     """True for metadata keys (leading underscore), which are not per-point arrays."""
     return name.startswith("_")
+
+
+def unique_name(name: str, taken: set[str], limit: int | None = None) -> str:
+    """`name` as a field name every format can hold, added to `taken`: printable ASCII
+    without spaces (other characters become "_"), at most `limit` characters, and a suffix
+    _2, _3, ... where it would repeat a name in `taken` (no attribute is dropped or clashes)."""
+    clean = "".join(c if c.isascii() and c.isprintable() and not c.isspace() else "_"
+                    for c in name) or "_"
+    base = clean[:limit] if limit else clean
+    candidate, k = base, 2
+    while candidate in taken:
+        suffix = f"_{k}"
+        candidate = (base[:limit - len(suffix)] if limit else base) + suffix
+        k += 1
+    taken.add(candidate)
+    return candidate
+
+
+#: What a file's own field named with a leading underscore is called among the attributes.
+FIELD_PREFIX = "field"
+
+
+def field_name(name: str) -> str:
+    """The attribute name of a file's own field: one starting with an underscore, which is
+    hsurf's metadata namespace, gets the prefix ``field`` (``_hidden`` -> ``field_hidden``),
+    so that it stays per-point data instead of being taken for metadata."""
+    return FIELD_PREFIX + name if name.startswith("_") else name
 
 
 def normals_to_write(normals: np.ndarray | None, attributes: Attributes) -> np.ndarray | None:
@@ -131,7 +159,9 @@ def split_table(data: np.ndarray, names: list[str] | None = None) -> tuple[np.nd
         attributes[NORMALS] = np.ascontiguousarray(data[:, 3:6], dtype=np.float32)
         start = 6
     for i in range(start, columns):
-        name = names[i] if names is not None else f"column_{i}"
+        name = field_name(names[i]) if names is not None else f"column_{i}"
+        if name in attributes:  # a header naming a column twice: the copy is kept too
+            name = f"{name}_{i}"
         attributes[name] = np.ascontiguousarray(data[:, i])
     return points, attributes
 

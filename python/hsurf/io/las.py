@@ -37,12 +37,15 @@ import numpy as np
 
 from ..errors import InputError, MissingDependencyError, PointCloudFileError
 from ._common import (
+    FIELD_PREFIX,
     NORMALS,
     READ_ERRORS,
     Attributes,
+    field_name,
     intensity_limits,
     normals_to_write,
     point_attributes,
+    unique_name,
 )
 
 SOURCE = "_las"
@@ -253,7 +256,7 @@ def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     for name in names:
         if name in ("X", "Y", "Z") or (NORMALS in attributes and name in NORMAL_DIMENSIONS):
             continue
-        attributes[name] = np.array(las[name])
+        attributes[field_name(name)] = np.array(las[name])
     attributes[SOURCE] = LasSource(header=las.header, record=las.points)
     return points, attributes
 
@@ -284,8 +287,10 @@ def _fits(array: np.ndarray, info) -> bool:
     return array.size == 0 or (array.min() >= limits[0] and array.max() <= limits[1])
 
 
-def _extra_params(name: str, array: np.ndarray) -> list[tuple[str, np.ndarray, Any]]:
-    """(dimension name, values, ExtraBytesParams) for an attribute stored as extra bytes."""
+def _extra_params(name: str, array: np.ndarray,
+                  taken: set[str]) -> list[tuple[str, np.ndarray, Any]]:
+    """(dimension name, values, ExtraBytesParams) for an attribute stored as extra bytes,
+    under names of at most 32 ASCII characters that are not in `taken` (then added)."""
     import laspy
 
     if array.dtype.kind == "b":
@@ -293,13 +298,13 @@ def _extra_params(name: str, array: np.ndarray) -> list[tuple[str, np.ndarray, A
     elif array.dtype.kind == "f" and array.dtype.itemsize not in (4, 8):
         array = array.astype(np.float32 if array.dtype.itemsize < 4 else np.float64)
     base = array.dtype.newbyteorder("<").str.lstrip("<|")
-    name = name[:32]
-    if array.ndim == 1:
-        return [(name, array, laspy.ExtraBytesParams(name, base))]
-    if array.shape[1] in (2, 3):
-        return [(name, array, laspy.ExtraBytesParams(name, f"{array.shape[1]}{base}"))]
-    return [(f"{name[:28]}_{j}", array[:, j], laspy.ExtraBytesParams(f"{name[:28]}_{j}", base))
-            for j in range(array.shape[1])]
+    if array.ndim == 1 or array.shape[1] in (2, 3):
+        name = unique_name(name, taken, 32)
+        kind = base if array.ndim == 1 else f"{array.shape[1]}{base}"
+        return [(name, array, laspy.ExtraBytesParams(name, kind))]
+    names = [unique_name(f"{name[:28]}_{j}", taken, 32) for j in range(array.shape[1])]
+    return [(part, array[:, j], laspy.ExtraBytesParams(part, base))
+            for j, part in enumerate(names)]
 
 
 def _normalised_intensity(attributes: Attributes, n: int) -> Attributes:
@@ -395,16 +400,22 @@ def write_las(
     lowered = {name.lower() for name in existing}
     assign: list[tuple[str, np.ndarray]] = []
     extras: list[tuple[str, np.ndarray, Any]] = []
+    taken: set[str] = set()  # names of the dimensions this write adds
     for name, array in point_attributes(attributes, n):
         if name in ("X", "Y", "Z", "x", "y", "z"):
             continue
+        if name.startswith(FIELD_PREFIX + "_") and name[len(FIELD_PREFIX):] in existing:
+            name = name[len(FIELD_PREFIX):]  # the file's own dimension "_..." (field_name)
         info = existing.get(name)
         if info is not None and (not info.is_standard or _fits(array, info)):
             assign.append((name, array))
             continue
         if info is not None or name.lower() in lowered:
             name = f"{name}_extra"
-        for dim, values, params in _extra_params(name, array):
+        if name in existing:  # an extra dimension of the source: stored back into it
+            assign.append((name, array))
+            continue
+        for dim, values, params in _extra_params(name, array, taken):
             if dim in existing:
                 assign.append((dim, values))
             else:

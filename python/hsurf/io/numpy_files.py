@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PointCloudFileError
-from ._common import NORMALS, Attributes, normals_to_write, split_table
+from ._common import NORMALS, Attributes, field_name, normals_to_write, split_table
 
 
 def _scalar(data: np.ndarray, name: str) -> bool:
@@ -50,7 +50,8 @@ def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attribut
         if (name not in taken and field.base.kind in "biuf" and len(field.shape) <= 1
                 and 0 not in field.shape):
             values = np.ascontiguousarray(data[name])
-            attributes[name] = values.astype(values.dtype.newbyteorder("="))  # native order
+            # native byte order
+            attributes[field_name(name)] = values.astype(values.dtype.newbyteorder("="))
     return points, attributes
 
 

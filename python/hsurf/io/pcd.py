@@ -31,10 +31,12 @@ from ._common import (
     NORMALS,
     VIEWPOINT,
     Attributes,
+    field_name,
     float32_lossless,
     normals_to_write,
     point_attributes,
     text_rows,
+    unique_name,
 )
 
 ENCODINGS = ("ascii", "binary", "binary_compressed")
@@ -254,11 +256,11 @@ def read_pcd(path: Path) -> tuple[np.ndarray, Attributes]:
         attributes[NORMALS] = np.column_stack([data[f] for f in _NORMAL_FIELDS]).astype(
             np.float32)
     for name in header.fields:
-        if name in ("x", "y", "z") or name.startswith("_pad") or (
+        if name in ("x", "y", "z") or name == "_" or name.startswith("_pad") or (
                 NORMALS in attributes and name in _NORMAL_FIELDS):
-            continue
+            continue  # "_": PCL's padding
         column = data[name]
-        attributes[name] = column.astype(column.dtype.newbyteorder("="))
+        attributes[field_name(name)] = column.astype(column.dtype.newbyteorder("="))
     attributes["_pcd_viewpoint"] = header.viewpoint
     attributes[VIEWPOINT] = np.array(header.viewpoint[:3], dtype=np.float64)
     attributes["_pcd_size"] = (header.width, header.height)
@@ -278,10 +280,7 @@ def _fields(points: np.ndarray, normals: np.ndarray | None,
         fields += [(f, normals[:, i]) for i, f in enumerate(_NORMAL_FIELDS)]
     taken = {name for name, _ in fields}
     for name, array in point_attributes(attributes, len(points)):
-        name = "_".join(name.split())
-        if name in taken:
-            continue
-        taken.add(name)
+        name = unique_name(name, taken)
         if array.dtype.kind == "b":
             array = array.astype(np.uint8)
         elif array.dtype.kind == "f" and array.dtype.itemsize not in (4, 8):

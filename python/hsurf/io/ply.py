@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PointCloudFileError
-from ._common import NORMALS, Attributes, float32_lossless, normals_to_write, point_attributes
+from ._common import (
+    NORMALS,
+    Attributes,
+    field_name,
+    float32_lossless,
+    normals_to_write,
+    point_attributes,
+    unique_name,
+)
 
 _COORDS = ("x", "y", "z")
 _NORMALS = ("nx", "ny", "nz")
@@ -47,7 +55,7 @@ def read_ply(path: Path) -> tuple[np.ndarray, Attributes]:
         if name in _COORDS or (NORMALS in attributes and name in _NORMALS):
             continue
         column = data[name]
-        attributes[name] = column.astype(column.dtype.newbyteorder("="))
+        attributes[field_name(name)] = column.astype(column.dtype.newbyteorder("="))
     return points, attributes
 
 
@@ -90,11 +98,7 @@ def write_ply(
             (f"{name}_{j}", array[:, j]) for j in range(array.shape[1])
         ]
         for part_name, part in parts:
-            part_name = "_".join(part_name.split())
-            if part_name in taken:
-                continue
-            taken.add(part_name)
-            columns.append((part_name, _storable(part)))
+            columns.append((unique_name(part_name, taken), _storable(part)))
     vertex = np.empty(len(points), dtype=[(name, col.dtype) for name, col in columns])
     for name, col in columns:
         vertex[name] = col
