@@ -401,6 +401,19 @@ def test_list_files_comments_bom_and_bad_bytes(folder, tmp_path):
         read_list(tmp_path / "latin1.txt")
 
 
+def test_data_files_skip_a_bom_and_name_an_index_beyond_64_bits(tmp_path):
+    from hsurf.training.data.pcpnet import PcpnetFormatError, read_index_file, read_vector_file
+
+    (tmp_path / "bom.xyz").write_bytes(b"\xef\xbb\xbf1 2 3\n4 5 6\n")
+    np.testing.assert_array_equal(read_vector_file(tmp_path / "bom.xyz"), [[1, 2, 3], [4, 5, 6]])
+    (tmp_path / "bom.pidx").write_bytes(b"\xef\xbb\xbf1\n2\n")
+    np.testing.assert_array_equal(read_index_file(tmp_path / "bom.pidx", 10), [1, 2])
+    (tmp_path / "big.pidx").write_text("1\n2\n99999999999999999999999\n")
+    with pytest.raises(PcpnetFormatError, match="big.pidx:3: index 99999999999999999999999 is "
+                                                "beyond 64 bits"):
+        read_index_file(tmp_path / "big.pidx", 10)
+
+
 def test_shape_without_usable_queries_is_skipped_with_a_reason(tmp_path):
     points, normals = _sphere(2000, seed=5)
     root = tmp_path / "pcpnet"

@@ -99,9 +99,11 @@ def _diagnose(path: Path, columns: int, integer: bool) -> PcpnetFormatError:
             )
         for value in fields:
             try:
-                convert(value)
+                parsed = convert(value.lstrip("\ufeff") if number == 1 else value)
             except ValueError:
                 return PcpnetFormatError(path, number, f"{value!r} is not a valid {kind}")
+            if integer and not -2**63 <= parsed < 2**63:
+                return PcpnetFormatError(path, number, f"index {value} is beyond 64 bits")
     return PcpnetFormatError(path, None, "could not be parsed")
 
 
@@ -118,7 +120,8 @@ def _load_table(path: Path, columns: int, integer: bool) -> np.ndarray:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # empty input
-            table = np.loadtxt(path, dtype=dtype, comments="#", ndmin=2)
+            table = np.loadtxt(path, dtype=dtype, comments="#", ndmin=2,
+                               encoding="utf-8-sig")  # a BOM skipped, as in list files
     except ValueError:
         raise _diagnose(path, columns, integer) from None
     if table.size == 0:
