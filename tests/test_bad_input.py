@@ -331,17 +331,6 @@ def test_tiny_and_huge_scales_give_the_same_normals(engine, sphere):
         assert np.isfinite(hsurf.pca_normals(sphere * scale)).all()
 
 
-def test_extent_too_small_for_float32_distances_is_refused(engine, sphere):
-    """Below 1e-12 units squared float32 distances underflow (points would look coincident:
-    NaN rows, or silently wrong PCA normals): refused, naming the extent. Points that all
-    coincide are still fine (NaN rows)."""
-    for call in (engine.estimate, hsurf.pca_normals, hsurf.Cloud):
-        with pytest.raises(hsurf.InputError, match="the cloud spans only 2[.0-9]*e-20 units; at "
-                                                   "least 1e-12 is needed"):
-            call(sphere * 1e-20)
-    assert np.isnan(hsurf.pca_normals(np.ones((50, 3)))).all()
-
-
 def test_engine_options_set_later_and_progress_are_checked(fast_bytes, sphere):
     fast = hsurf.Engine(fast_bytes, threads=1)
     with pytest.raises(hsurf.InputError, match=f"fast_coverage = {M + 1} must be at most the "
@@ -737,6 +726,20 @@ def test_a_model_with_external_data_is_refused_wherever_it_is_run(tmp_path, monk
                 hsurf.Engine(path)
         with pytest.raises(hsurf.ModelError, match="external data files"):
             hsurf.Engine(path.read_bytes())
+
+
+def test_the_word_external_in_another_load_error_is_not_taken_for_external_data():
+    onnx = pytest.importorskip("onnx")
+    from onnx import numpy_helper
+
+    proto = onnx.load_from_string(constant_normal_model(32, point_normals=8))
+    for i, init in enumerate(proto.graph.initializer):
+        if init.name == "zero":  # float -> int64: Mul(float, int64) is a type error
+            proto.graph.initializer[i].CopyFrom(numpy_helper.from_array(
+                numpy_helper.to_array(init).astype(np.int64), "zero"))
+    proto.graph.node[1].name = "external_mul"
+    with pytest.raises(hsurf.ModelError, match="not a loadable ONNX model.*external_mul"):
+        hsurf.Engine(proto.SerializeToString())
 
 
 @pytest.mark.parametrize("meta, message", [

@@ -182,9 +182,40 @@ def test_file_fields_named_like_hsurf_metadata_stay_data(tmp_path):
     back = laspy.read(tmp_path / "q2.las")
     assert list(back.point_format.extra_dimension_names) == ["_q"]
     np.testing.assert_array_equal(back["_q"], np.arange(1, 51))
-    (tmp_path / "twice.csv").write_text("x,y,z,a,a\n1,2,3,4,5\n")
-    _, attributes = hsurf.read(tmp_path / "twice.csv")
-    assert attributes["a"][0] == 4 and attributes["a_4"][0] == 5
+    (tmp_path / "twice.csv").write_text("x,y,z,a,a_2,a\n1,2,3,4,5,6\n")
+    _, attributes = hsurf.read(tmp_path / "twice.csv")  # no suffix lands on a real column
+    assert {k: float(v[0]) for k, v in attributes.items()} == {"a": 4, "a_2": 5, "a_3": 6}
+    (tmp_path / "xyzX.csv").write_text("x,y,z,intensity,X\n1,2,3,4,5\n")
+    points, attributes = hsurf.read(tmp_path / "xyzX.csv")  # the first three are x y z
+    assert points.tolist() == [[1, 2, 3]] and float(attributes["X"][0]) == 5
+    # "_h" beside a real "field_h": both kept, and an edit goes back where it was read from.
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims([laspy.ExtraBytesParams("_h", "f4"),
+                           laspy.ExtraBytesParams("field_h", "f4")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.arange(3.0), np.zeros(3), np.zeros(3)
+    las["_h"], las["field_h"] = np.ones(3), np.full(3, 2.0)
+    las.write(tmp_path / "h.las")
+    points, attributes = hsurf.read(tmp_path / "h.las")
+    assert float(attributes["field_h"][0]) == 2 and float(attributes["field_h_2"][0]) == 1
+    attributes["field_h"] = attributes["field_h"] + 10
+    hsurf.write(tmp_path / "h2.las", points, attributes=attributes)
+    back = laspy.read(tmp_path / "h2.las")
+    assert float(back["_h"][0]) == 1 and float(back["field_h"][0]) == 12
+    # A new attribute whose 32-character name would be an existing dimension's gets its own.
+    long = "abcdefghijklmnopqrstuvwxyz012345"
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.add_extra_dims([laspy.ExtraBytesParams(long, "f4")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.arange(3.0), np.zeros(3), np.zeros(3)
+    las[long] = np.ones(3)
+    las.write(tmp_path / "long.las")
+    points, attributes = hsurf.read(tmp_path / "long.las")
+    attributes[long + "6789"] = np.full(3, 2.0)
+    hsurf.write(tmp_path / "long2.las", points, attributes=attributes)
+    back = laspy.read(tmp_path / "long2.las")
+    assert float(back[long][0]) == 1
+    assert float(back["abcdefghijklmnopqrstuvwxyz0123_2"][0]) == 2
 
 
 def test_attribute_names_any_format_can_hold(tmp_path):
@@ -670,6 +701,7 @@ def test_laz_of_point_formats_9_and_10_with_scanner_channels_is_refused(tmp_path
     las = laspy.LasData(header, record)
     las.write(tmp_path / "channel0.las")
     las.scanner_channel = np.arange(2000) % 2
+    las.wavepacket_offset = np.arange(2000, dtype=np.uint64) * 256
     las.write(tmp_path / "channels.las")
     calls = []
     with pytest.raises(PointCloudFileError, match="o.laz: LAZ output of point format 10 with "
@@ -684,6 +716,12 @@ def test_laz_of_point_formats_9_and_10_with_scanner_channels_is_refused(tmp_path
     process_las(tmp_path / "channels.las", tmp_path / "o.las", engine)
     process_las(tmp_path / "channel0.las", tmp_path / "o0.laz", engine)
     assert laspy.read(tmp_path / "o0.laz").header.point_count == 2000
+    # Several channels without wave packet data: lazrs keeps the zeros, so LAZ is fine.
+    las.wavepacket_offset = np.zeros(2000, np.uint64)
+    las.write(tmp_path / "nowave.las")
+    process_las(tmp_path / "nowave.las", tmp_path / "nowave.laz", engine)
+    back = laspy.read(tmp_path / "nowave.laz")
+    np.testing.assert_array_equal(back.scanner_channel, np.arange(2000) % 2)
 
 
 def test_a_point_count_reaching_into_the_extended_records_is_refused(tmp_path):

@@ -149,6 +149,10 @@ def test_bad_arguments_are_input_errors():
     # Values that are not real numbers are named, not a bare NumPy error or a warning.
     with pytest.raises(hsurf.InputError, match="viewpoint must be real numbers"):
         orient_normals(pts, normals, viewpoint="abc")
+    from fractions import Fraction  # Python numbers still convert
+
+    np.testing.assert_array_equal(orient_normals(pts, normals, viewpoint=[Fraction(1, 2), 0, 0]),
+                                  orient_normals(pts, normals, viewpoint=[0.5, 0, 0]))
     with pytest.raises(hsurf.InputError, match="normals must be real numbers"):
         orient_normals(pts, normals.astype(np.complex64))
     with pytest.raises(hsurf.InputError, match="normals must be real numbers"):

@@ -179,7 +179,7 @@ def test_estimate_tiled_input_checks(engine):
     assert estimate_tiled(engine, np.zeros((0, 3))).shape == (0, 3)
     with pytest.raises(hsurf.InputError, match="patch size"):
         estimate_tiled(engine, np.zeros((P - 1, 3)))
-    for bad in (-1.0, float("inf"), float("nan"), "abc", True):
+    for bad in (-1.0, float("inf"), float("nan"), "abc", True, 10**400):
         with pytest.raises(hsurf.InputError, match="tile_size must be a positive finite"):
             estimate_tiled(engine, np.random.default_rng(0).random((100, 3)), tile_size=bad)
     with pytest.raises(hsurf.InputError, match="more than"):  # not silently coarsened

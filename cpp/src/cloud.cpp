@@ -16,9 +16,6 @@ namespace {
 // Largest |coordinate - origin| accepted: 3 * (2 * 5e17)^2 = 3e36 stays below FLT_MAX (3.4e38),
 // so squared distances in the float32 kNN never overflow.
 constexpr double kMaxLocalCoordinate = 5e17;
-// The smallest extent of a cloud: its points' squared float32 distances stay normal numbers
-// (above 1.2e-38) down to about 1e-7 of it.
-constexpr double kMinExtent = 1e-12;
 
 // Reads one coordinate; memcpy because numpy arrays need not be aligned.
 double read_coordinate(const CoordinateView& v, int64_t row, int64_t col) {
@@ -80,12 +77,6 @@ Cloud Cloud::from_view(const CoordinateView& v) {
                          "axis " + std::to_string(c) + "; at most 1e18 is supported (squared " +
                          "distances are float32)");
     }
-  const double extent = v.rows > 0 ? std::max({hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]})
-                                    : 0.0;
-  if (extent > 0.0 && extent < kMinExtent)  // points that all coincide (0) have NaN normals
-    throw InputError("the cloud spans only " + short_number(extent) + " units; at least 1e-12 " +
-                     "is needed (squared distances are float32 and would underflow): rescale " +
-                     "the coordinates");
   std::vector<float> local(static_cast<size_t>(v.rows) * 3);
   for (int64_t i = 0; i < v.rows; ++i)
     for (int64_t c = 0; c < 3; ++c)

@@ -113,7 +113,11 @@ std::shared_ptr<Model> Model::from_bytes(const std::string& bytes, const ModelOp
     std::string message = e.what();
     std::transform(message.begin(), message.end(), message.begin(),
                    [](unsigned char c) { return static_cast<char>(std::tolower(c)); });
-    if (message.find("external") != std::string::npos)  // the folder above, or shape inference
+    // ONNX Runtime's words for it: the folder above in a path, or shape inference's.
+    const bool external = message.find(kNoExternalDataFolder) != std::string::npos ||
+                          message.find("external tensor") != std::string::npos ||
+                          message.find("external data") != std::string::npos;
+    if (external)
       throw ModelError(
           "the model keeps weights in external data files, which hsurf does not load: an "
           "hsurf model is one .onnx file (save it with onnx.save(model, path, "

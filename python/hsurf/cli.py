@@ -61,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as exc:  # the system refused a path (too long a name, no permission...)
         where = f"{exc.filename}: " if exc.filename else ""
+        if exc.filename2:
+            where = f"{exc.filename} -> {exc.filename2}: "
         print(f"hsurf: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except _Terminated:

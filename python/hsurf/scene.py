@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import as_points, check_memory_budget, is_int, is_real, viewpoint_for
+from ._validation import as_points, check_memory_budget, is_int, viewpoint_for
 from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
@@ -223,7 +223,7 @@ def process_las(
     block = _block_bytes(budget)
     if dst.suffix.lower() == ".laz" and header.point_format.id in (9, 10):
         for chunk in _chunks(laspy, src, chunk_points):  # before any work, not at the end
-            las_io.check_laz_waveforms(header.point_format.id, chunk.scanner_channel, dst)
+            las_io.check_laz_waveforms(header.point_format.id, chunk, dst)
 
     try:
         work = Path(tempfile.mkdtemp(prefix=temporary_prefix(dst.name), suffix=".hsurf-tiles",
@@ -932,8 +932,14 @@ class Facing:
 
 
 def _check_tile_size(tile_size: object) -> None:
-    if tile_size is not None and not (is_real(tile_size) and math.isfinite(tile_size)
-                                      and tile_size > 0):
+    if tile_size is None:
+        return
+    try:  # any real number (0-d arrays, Fractions); not text or bools
+        value = (float("nan") if isinstance(tile_size, (bool, str, bytes))
+                 else float(tile_size))  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
         raise InputError(f"tile_size must be a positive finite number or None, not "
                          f"{tile_size!r}")
 
@@ -960,8 +966,7 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 if facing is not None:
                     normals = facing.apply(normals, chunk, str(src))
                 if compress and header.point_format.id in (9, 10):
-                    las_io.check_laz_waveforms(header.point_format.id, chunk.scanner_channel,
-                                               dst)
+                    las_io.check_laz_waveforms(header.point_format.id, chunk, dst)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:
                     out.array[name] = chunk.array[name]

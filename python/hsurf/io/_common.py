@@ -70,13 +70,16 @@ def is_reserved(name: str) -> bool:
     return name.startswith("_")
 
 
-def unique_name(name: str, taken: set[str], limit: int | None = None) -> str:
+def unique_name(name: str, taken: set[str], limit: int | None = None,
+                clean: bool = True) -> str:
     """`name` as a field name every format can hold, added to `taken`: printable ASCII
-    without spaces (other characters become "_"), at most `limit` characters, and a suffix
-    _2, _3, ... where it would repeat a name in `taken` (no attribute is dropped or clashes)."""
-    clean = "".join(c if c.isascii() and c.isprintable() and not c.isspace() else "_"
-                    for c in name) or "_"
-    base = clean[:limit] if limit else clean
+    without spaces (other characters become "_"; unless not `clean`), at most `limit`
+    characters, and a suffix _2, _3, ... where it would repeat a name in `taken` (no
+    attribute is dropped or clashes)."""
+    if clean:
+        name = "".join(c if c.isascii() and c.isprintable() and not c.isspace() else "_"
+                       for c in name) or "_"
+    base = name[:limit] if limit else name
     candidate, k = base, 2
     while candidate in taken:
         suffix = f"_{k}"
@@ -90,11 +93,29 @@ def unique_name(name: str, taken: set[str], limit: int | None = None) -> str:
 FIELD_PREFIX = "field"
 
 
-def field_name(name: str) -> str:
-    """The attribute name of a file's own field: one starting with an underscore, which is
-    hsurf's metadata namespace, gets the prefix ``field`` (``_hidden`` -> ``field_hidden``),
-    so that it stays per-point data instead of being taken for metadata."""
-    return FIELD_PREFIX + name if name.startswith("_") else name
+def attribute_names(names: list[str]) -> dict[str, str]:
+    """The attribute name of each of a file's field names (in order; a name given twice maps
+    its last occurrence): its own, except that one starting with an underscore, hsurf's
+    metadata namespace, gets the prefix ``field`` (``_hidden`` -> ``field_hidden``), and a
+    name taken already (``_h`` beside a real ``field_h``) a suffix _2, _3, ... Names without
+    an underscore keep theirs first, so no field is lost or renamed into another."""
+    return dict(zip(names, attribute_list(names), strict=True))
+
+
+def attribute_list(names: list[str]) -> list[str]:
+    """:func:`attribute_names` as a list, one per position (a header naming a column twice
+    gets two attributes: ``a`` and ``a_2``)."""
+    taken: set[str] = set()
+    out: list[str | None] = [None] * len(names)
+    for i, name in enumerate(names):
+        if not name.startswith("_") and name not in taken:
+            out[i] = name
+            taken.add(name)
+    for i, name in enumerate(names):
+        if out[i] is None:
+            base = FIELD_PREFIX + name if name.startswith("_") else name
+            out[i] = unique_name(base, taken, clean=False)
+    return [name for name in out if name is not None]
 
 
 def normals_to_write(normals: np.ndarray | None, attributes: Attributes) -> np.ndarray | None:
@@ -153,15 +174,14 @@ def split_table(data: np.ndarray, names: list[str] | None = None) -> tuple[np.nd
     points = np.ascontiguousarray(data[:, :3], dtype=np.float64)
     attributes: Attributes = {}
     columns = data.shape[1]
+    renamed = None if names is None else attribute_list(list(names))
     start = 3
     named_normals = names is not None and [n.lower() for n in names[3:6]] == ["nx", "ny", "nz"]
     if columns >= 6 and (named_normals or not len(data) or looks_like_normals(data[:, 3:6])):
         attributes[NORMALS] = np.ascontiguousarray(data[:, 3:6], dtype=np.float32)
         start = 6
     for i in range(start, columns):
-        name = field_name(names[i]) if names is not None else f"column_{i}"
-        if name in attributes:  # a header naming a column twice: the copy is kept too
-            name = f"{name}_{i}"
+        name = renamed[i] if renamed is not None else f"column_{i}"
         attributes[name] = np.ascontiguousarray(data[:, i])
     return points, attributes
 

@@ -41,7 +41,7 @@ from ._common import (
     NORMALS,
     READ_ERRORS,
     Attributes,
-    field_name,
+    attribute_names,
     intensity_limits,
     normals_to_write,
     point_attributes,
@@ -172,17 +172,24 @@ def edit_extra_dims(header: Any, add: list[Any] | tuple = (), remove: list[str] 
                 structs[i] = old
 
 
-def check_laz_waveforms(point_format_id: int, scanner_channel: Any,
-                        path: Path | None = None) -> None:
-    """Refuses LAZ output of point formats 9 and 10 with a scanner channel other than 0: the
-    lazrs encoder (0.8) then garbles the wave packet fields (wavepacket_offset,
-    return_point_wave_location, x_t, y_t, z_t) without an error. PointCloudFileError naming
-    `path`, or InputError without one (a writer given a temporary path)."""
-    if point_format_id not in (9, 10) or not np.any(np.asarray(scanner_channel) != 0):
+#: The wave packet fields of point formats 9 and 10.
+_WAVE_FIELDS = ("wavepacket_index", "wavepacket_offset", "wavepacket_size",
+                "return_point_wave_location", "x_t", "y_t", "z_t")
+
+
+def check_laz_waveforms(point_format_id: int, points: Any, path: Path | None = None) -> None:
+    """Refuses LAZ output of point formats 9 and 10 whose `points` (a laspy record or chunk)
+    have a scanner channel other than 0 and wave packet data: the lazrs encoder (0.8) then
+    garbles the wave packet fields without an error (all-zero fields survive).
+    PointCloudFileError naming `path`, or InputError without one (a writer given a temporary
+    path)."""
+    if point_format_id not in (9, 10) or not np.any(np.asarray(points["scanner_channel"])):
+        return
+    if not any(np.any(np.asarray(points[name])) for name in _WAVE_FIELDS):
         return
     message = (f"LAZ output of point format {point_format_id} with scanner channels other "
                "than 0 would lose its wave packet fields (a defect of the lazrs encoder); "
-               "write .las instead")
+               "write LAS (.las) instead (for tiles, give .las inputs)")
     if path is None:
         raise InputError(message)
     raise PointCloudFileError(f"{path}: {message}")
@@ -253,10 +260,11 @@ def read_las(path: Path) -> tuple[np.ndarray, Attributes]:
     if all(n in names for n in NORMAL_DIMENSIONS):
         attributes[NORMALS] = np.column_stack(
             [np.asarray(las[n], dtype=np.float32) for n in NORMAL_DIMENSIONS])
+    renamed = attribute_names(names)
     for name in names:
         if name in ("X", "Y", "Z") or (NORMALS in attributes and name in NORMAL_DIMENSIONS):
             continue
-        attributes[field_name(name)] = np.array(las[name])
+        attributes[renamed[name]] = np.array(las[name])
     attributes[SOURCE] = LasSource(header=las.header, record=las.points)
     return points, attributes
 
@@ -400,12 +408,13 @@ def write_las(
     lowered = {name.lower() for name in existing}
     assign: list[tuple[str, np.ndarray]] = []
     extras: list[tuple[str, np.ndarray, Any]] = []
-    taken: set[str] = set()  # names of the dimensions this write adds
+    taken = set(existing)  # a new dimension never takes an existing one's name
     for name, array in point_attributes(attributes, n):
         if name in ("X", "Y", "Z", "x", "y", "z"):
             continue
-        if name.startswith(FIELD_PREFIX + "_") and name[len(FIELD_PREFIX):] in existing:
-            name = name[len(FIELD_PREFIX):]  # the file's own dimension "_..." (field_name)
+        if (name not in existing and name.startswith(FIELD_PREFIX + "_")
+                and name[len(FIELD_PREFIX):] in existing):
+            name = name[len(FIELD_PREFIX):]  # the file's own dimension "_..." (attribute_names)
         info = existing.get(name)
         if info is not None and (not info.is_standard or _fits(array, info)):
             assign.append((name, array))
@@ -453,7 +462,7 @@ def write_las(
     for i, axis in enumerate("XYZ"):
         record.array[axis] = counts[:, i]
     if compress and fmt.id in (9, 10):
-        check_laz_waveforms(fmt.id, record["scanner_channel"])
+        check_laz_waveforms(fmt.id, record)
     las = laspy.LasData(header=header, points=record)
     try:
         with open(path, "wb") as handle:

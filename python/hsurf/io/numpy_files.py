@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PointCloudFileError
-from ._common import NORMALS, Attributes, field_name, normals_to_write, split_table
+from ._common import NORMALS, Attributes, attribute_names, normals_to_write, split_table
 
 
 def _scalar(data: np.ndarray, name: str) -> bool:
@@ -45,13 +45,14 @@ def _read_structured(path: Path, data: np.ndarray) -> tuple[np.ndarray, Attribut
         attributes[NORMALS] = np.column_stack([data[k] for k in ("nx", "ny", "nz")]).astype(
             np.float32)
         taken |= {"nx", "ny", "nz"}
+    renamed = attribute_names(list(names))
     for name in names:
         field = data.dtype[name]
         if (name not in taken and field.base.kind in "biuf" and len(field.shape) <= 1
                 and 0 not in field.shape):
             values = np.ascontiguousarray(data[name])
             # native byte order
-            attributes[field_name(name)] = values.astype(values.dtype.newbyteorder("="))
+            attributes[renamed[name]] = values.astype(values.dtype.newbyteorder("="))
     return points, attributes
 
 

@@ -31,7 +31,7 @@ from ._common import (
     NORMALS,
     VIEWPOINT,
     Attributes,
-    field_name,
+    attribute_names,
     float32_lossless,
     normals_to_write,
     point_attributes,
@@ -255,12 +255,13 @@ def read_pcd(path: Path) -> tuple[np.ndarray, Attributes]:
     if all(f in header.fields for f in _NORMAL_FIELDS):
         attributes[NORMALS] = np.column_stack([data[f] for f in _NORMAL_FIELDS]).astype(
             np.float32)
+    renamed = attribute_names(list(header.fields))
     for name in header.fields:
         if name in ("x", "y", "z") or name == "_" or name.startswith("_pad") or (
                 NORMALS in attributes and name in _NORMAL_FIELDS):
             continue  # "_": PCL's padding
         column = data[name]
-        attributes[field_name(name)] = column.astype(column.dtype.newbyteorder("="))
+        attributes[renamed[name]] = column.astype(column.dtype.newbyteorder("="))
     attributes["_pcd_viewpoint"] = header.viewpoint
     attributes[VIEWPOINT] = np.array(header.viewpoint[:3], dtype=np.float64)
     attributes["_pcd_size"] = (header.width, header.height)

@@ -17,7 +17,7 @@ from ..errors import PointCloudFileError
 from ._common import (
     NORMALS,
     Attributes,
-    field_name,
+    attribute_names,
     float32_lossless,
     normals_to_write,
     point_attributes,
@@ -51,11 +51,12 @@ def read_ply(path: Path) -> tuple[np.ndarray, Attributes]:
     attributes: Attributes = {}
     if all(n in scalars for n in _NORMALS):
         attributes[NORMALS] = np.column_stack([data[n] for n in _NORMALS]).astype(np.float32)
+    renamed = attribute_names(list(scalars))
     for name in scalars:
         if name in _COORDS or (NORMALS in attributes and name in _NORMALS):
             continue
         column = data[name]
-        attributes[field_name(name)] = column.astype(column.dtype.newbyteorder("="))
+        attributes[renamed[name]] = column.astype(column.dtype.newbyteorder("="))
     return points, attributes
 
 

@@ -112,6 +112,8 @@ def _xyz_first(path: Path, data: np.ndarray, names: list[str]) -> tuple[np.ndarr
     nx, ny, nz when named, the others after them in file order (``time,x,y,z`` becomes
     ``x,y,z,time``)."""
     lowered = [name.lower() for name in names]
+    if lowered[:3] == ["x", "y", "z"]:  # the usual layout: the first three, whatever follows
+        return data, names
     if any(lowered.count(axis) != 1 for axis in "xyz"):
         raise PointCloudFileError(
             f"{path}: the header must name one x, one y and one z column, it names "
