@@ -82,7 +82,7 @@ from .engine import (
 from .errors import InputError, ModelError, PointCloudFileError, require
 from .io import las as las_io
 from .io.atomic import atomic_output, temporary_prefix
-from .trajectory import Trajectory
+from .trajectory import TimeSpan, Trajectory
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
            "process_tiles"]
@@ -1252,7 +1252,7 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
     laspy = scene._import_laspy()
     facing = _facing(unit.context)
     trajectory = None if facing is None else facing.trajectory
-    span = [np.inf, -np.inf]  # of the core points' gps_time
+    span = TimeSpan(unit.info["path"])  # of the core points' gps_time
     folder.mkdir(exist_ok=True)
     spill = folder / "gathered.bin"
     read: dict[str, list[int]] = {}
@@ -1287,12 +1287,8 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
                         is_core = unit.is_core(xyz, idx)
                         core += int(is_core.sum())
                         keep |= is_core
-                        if trajectory is not None and is_core.any():
-                            stamps = np.asarray(chunk.gps_time)[is_core]
-                            if not np.isfinite(stamps).all():
-                                trajectory.check_times(stamps, str(path))  # names the NaN
-                            span = [min(span[0], float(stamps.min())),
-                                    max(span[1], float(stamps.max()))]
+                        if trajectory is not None:
+                            span.add(np.asarray(chunk.gps_time)[is_core])
                     if keep.any():
                         records = np.empty(int(keep.sum()), dtype=scene._RECORD)
                         records["xyz"], records["idx"] = xyz[keep], idx[keep]
@@ -1303,9 +1299,8 @@ def _gather(unit: _Unit, box: np.ndarray, folder: Path, chunk_points: int, block
                 if done != f["points"]:
                     raise PointCloudFileError(f"{path}: the header says {f['points']} points, "
                                               f"the file holds {done}")
-                if i == unit.file and trajectory is not None and span[0] <= span[1]:
-                    # Before any estimation, not when the output is written.
-                    trajectory.check_covers(*span, str(path))
+                if i == unit.file and trajectory is not None:
+                    trajectory.check_span(span)  # before any estimation, not at the end
             except (PointCloudFileError, *las_io.read_errors(laspy)) as exc:
                 if i == unit.file:
                     raise

@@ -50,7 +50,7 @@ from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
 from .io import las as las_io
 from .io.atomic import atomic_output, no_folder, temporary_prefix
-from .trajectory import Trajectory
+from .trajectory import TimeSpan, Trajectory
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
 
@@ -221,9 +221,6 @@ def process_las(
     chunk_points, chunk_bytes = io_chunks(budget, int(header.point_format.size), chunk_points)
     limit = _cloud_limit(engine, budget - chunk_bytes)
     block = _block_bytes(budget)
-    if dst.suffix.lower() == ".laz" and header.point_format.id in (9, 10):
-        for chunk in _chunks(laspy, src, chunk_points):  # before any work, not at the end
-            las_io.check_laz_waveforms(header.point_format.id, chunk, dst)
 
     try:
         work = Path(tempfile.mkdtemp(prefix=temporary_prefix(dst.name), suffix=".hsurf-tiles",
@@ -236,10 +233,19 @@ def process_las(
             _write_las(laspy, src, dst, work / "normals.f32", 0, chunk_points, facing)
             return SceneSummary(0, 0, 0, time.perf_counter() - start_time)
         coords = work / "coords.f64"
-        bbox, times = _spill_coordinates(laspy, src, coords, chunk_points, n,
-                                         trajectory is not None)
+        # The first pass also checks, before any estimation, what the output will need.
+        span = TimeSpan(str(src)) if trajectory is not None else None
+        waves = dst.suffix.lower() == ".laz" and header.point_format.id in (9, 10)
+
+        def inspect(chunk: Any) -> None:
+            if span is not None:
+                span.add(chunk.gps_time)
+            if waves:
+                las_io.check_laz_waveforms(header.point_format.id, chunk, dst)
+
+        bbox = _spill_coordinates(laspy, src, coords, chunk_points, n, inspect)
         if trajectory is not None:
-            trajectory.check_covers(*times, str(src))
+            trajectory.check_span(span)
         tiling = _Tiling.build(
             bbox, n, lambda: (c[:, :2] for c in _read_coords(coords, n, chunk_points)),
             limit // 2, tile_size,
@@ -368,8 +374,7 @@ class _Tiling:
         span = np.maximum(bbox[3:5] - lo, 0.0)
         tiny = max(float(span.max()), 1.0) * 1e-9
         span = np.maximum(span, tiny)
-        if tile_size is not None:
-            _check_tile_size(tile_size)
+        if tile_size is not None:  # checked by the callers, before any work
             cell = float(tile_size)
             if math.ceil(span[0] / cell) * math.ceil(span[1] / cell) > _MAX_CELLS:
                 raise InputError(f"tile_size {tile_size} gives more than {_MAX_CELLS} tiles")
@@ -842,30 +847,23 @@ def _chunks(laspy: ModuleType, path: Path, chunk_points: int) -> Iterator[Any]:
 
 
 def _spill_coordinates(laspy: ModuleType, src: Path, coords: Path, chunk_points: int,
-                       n: int, times: bool = False) -> tuple[np.ndarray, tuple[float, float]]:
-    """Writes scaled (N, 3) float64 coordinates to `coords`; returns the (6,) bounding box and,
-    with `times`, the first and last ``gps_time`` (else (0, 0))."""
+                       n: int, inspect: Callable[[Any], None]) -> np.ndarray:
+    """Writes scaled (N, 3) float64 coordinates to `coords`, calling `inspect` on each laspy
+    chunk; returns the (6,) bounding box."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    span = [np.inf, -np.inf]
     count = 0
     with open(coords, "wb") as f:
         for chunk in _chunks(laspy, src, chunk_points):
             xyz = np.stack([np.asarray(chunk.x), np.asarray(chunk.y), np.asarray(chunk.z)], axis=1)
             lo = np.minimum(lo, xyz.min(axis=0))
             hi = np.maximum(hi, xyz.max(axis=0))
-            if times and len(chunk):
-                stamps = np.asarray(chunk.gps_time)
-                if not np.isfinite(stamps).all():
-                    raise InputError(f"{src}: {int((~np.isfinite(stamps)).sum())} points have "
-                                     "a NaN or infinite gps_time, which a trajectory cannot "
-                                     "place")
-                span = [min(span[0], float(stamps.min())), max(span[1], float(stamps.max()))]
+            inspect(chunk)
             xyz.tofile(f)
             count += len(xyz)
     if count != n:
         raise PointCloudFileError(f"{src}: the header says {n} points, the file holds {count}")
-    return np.concatenate([lo, hi]), ((span[0], span[1]) if times else (0.0, 0.0))
+    return np.concatenate([lo, hi])
 
 
 def _read_coords(path: Path, n: int, chunk_points: int) -> Iterator[np.ndarray]:
@@ -965,7 +963,7 @@ def _write_las(laspy: ModuleType, src: Path, dst: Path, normals_file: Path, n: i
                 normals = _read_normals(nf, done, m)
                 if facing is not None:
                     normals = facing.apply(normals, chunk, str(src))
-                if compress and header.point_format.id in (9, 10):
+                if compress:
                     las_io.check_laz_waveforms(header.point_format.id, chunk, dst)
                 out = laspy.ScaleAwarePointRecord.zeros(m, header=writer.header)
                 for name in chunk.array.dtype.names:

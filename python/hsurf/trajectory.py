@@ -39,6 +39,22 @@ def point_times(attributes: dict, what: str) -> np.ndarray:
                      f"{', '.join(TIME_NAMES[:-1])} or {TIME_NAMES[-1]})")
 
 
+class TimeSpan:
+    """The first and last of the point times of `what` (a file), seen chunk by chunk; a NaN
+    or infinite time is refused at once (InputError naming `what`)."""
+
+    def __init__(self, what: str) -> None:
+        self.what, self.low, self.high = what, np.inf, -np.inf
+
+    def add(self, times: object) -> None:
+        t = np.asarray(times, dtype=np.float64)
+        if not np.isfinite(t).all():
+            raise InputError(f"{self.what}: {int((~np.isfinite(t)).sum())} points have a NaN "
+                             "or infinite gps_time, which a trajectory cannot place")
+        if t.size:
+            self.low, self.high = min(self.low, float(t.min())), max(self.high, float(t.max()))
+
+
 class Trajectory:
     """Sensor positions at increasing times.
 
@@ -108,6 +124,11 @@ class Trajectory:
                 f"{what}: times {low!r} .. {high!r} reach beyond the trajectory's "
                 f"{first!r} .. {last!r}; the positions would be guesses (check that both use "
                 "the same time base, GPS week seconds or adjusted standard GPS time)")
+
+    def check_span(self, span: TimeSpan) -> None:
+        """InputError unless the times `span` saw lie within the trajectory's span."""
+        if span.low <= span.high:
+            self.check_covers(span.low, span.high, span.what)
 
     def check_times(self, times: np.ndarray, what: str) -> None:
         """InputError unless every one of the (N,) `times` of `what` is finite and within

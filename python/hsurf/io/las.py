@@ -138,11 +138,11 @@ def check_point_data(path: Path, header: Any) -> None:
             f"{path}: truncated or lying header: it declares {declared} points "
             f"({need} bytes with the header) but the file has {size} bytes"
         )
-    after = [(int(getattr(header, "start_of_first_evlr", 0) or 0), "extended records")
-             if int(getattr(header, "number_of_evlrs", 0) or 0) else (0, "")]
+    after = []  # (byte, what) of the records that follow the points
+    if getattr(header, "number_of_evlrs", 0):
+        after.append((int(header.start_of_first_evlr), "extended records"))
     if header.global_encoding.waveform_data_packets_internal:
-        after.append((int(getattr(header, "start_of_waveform_data_packet_record", 0) or 0),
-                      "waveform data"))
+        after.append((int(header.start_of_waveform_data_packet_record), "waveform data"))
     for start, what in after:
         if header.offset_to_point_data <= start < need:
             raise PointCloudFileError(
@@ -461,7 +461,7 @@ def write_las(
         raise InputError(f"cannot store attribute {name!r} in the LAS file: {exc}") from exc
     for i, axis in enumerate("XYZ"):
         record.array[axis] = counts[:, i]
-    if compress and fmt.id in (9, 10):
+    if compress:
         check_laz_waveforms(fmt.id, record)
     las = laspy.LasData(header=header, points=record)
     try:
