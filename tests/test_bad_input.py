@@ -8,6 +8,9 @@ metadata, renamed input/output) are not repeated here.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -642,9 +645,62 @@ def _sum_nodes(source="patches", out="normals"):
 AXES = numpy_helper.from_array(np.array([1], dtype=np.int64), "axes")
 
 
-def test_model_path_is_a_directory(tmp_path):
-    with pytest.raises(hsurf.ModelError, match="not found"):
+def test_model_paths_that_are_not_files_are_named(tmp_path):
+    with pytest.raises(hsurf.ModelError, match="is a folder, not an ONNX file"):
         hsurf.Engine(tmp_path)
+    with pytest.raises(hsurf.ModelError, match="model file not found"):
+        hsurf.Engine(tmp_path / "absent.onnx")
+    loop = tmp_path / "loop.onnx"
+    loop.symlink_to(loop)
+    with pytest.raises(hsurf.ModelError, match="loop.onnx: Too many levels of symbolic links"):
+        hsurf.Engine(loop)
+    with pytest.raises(hsurf.ModelError, match="not a regular file"):
+        hsurf.Engine("/dev/null")
+
+
+def test_a_model_path_that_is_not_utf8_loads(tmp_path, model_bytes):
+    path = tmp_path / os.fsdecode(b"model\xff.onnx")  # a legal Linux file name
+    path.write_bytes(model_bytes)
+    assert hsurf.Engine(path).patch_size == P
+    path.write_bytes(b"not onnx")
+    with pytest.raises(hsurf.ModelError, match="model\ufffd.onnx"):  # named, leniently
+        hsurf.Engine(path)
+
+
+def test_metadata_that_is_not_utf8_is_named_or_shown(tmp_path):
+    def with_meta(key: str, value: bytes) -> bytes:
+        model = onnx.load_from_string(constant_normal_model(P))
+        entry = next((e for e in model.metadata_props if e.key == key), None)
+        if entry is None:
+            entry = model.metadata_props.add()
+            entry.key = key
+        # protobuf refuses such str values: edit the serialised bytes instead.
+        entry.value = "@" * len(value)
+        return model.SerializeToString().replace(b"@" * len(value), value)
+
+    with pytest.raises(hsurf.ModelError, match="format '\ufffd\ufffd' is not supported"):
+        hsurf.Engine(with_meta("hsurf.format", b"\xff\xfe"))
+    engine = hsurf.Engine(with_meta("hsurf.model_name", b"caf\xe9"))
+    assert engine.metadata["hsurf.model_name"] == "caf\ufffd"
+
+
+def test_a_point_head_that_is_not_a_tensor_is_refused():
+    """It crashed the process (SIGSEGV) at load before."""
+    nodes = [*_sum_nodes(), helper.make_node("SequenceConstruct", ["normals"], ["point_normals"])]
+    data = _model([_tensor("patches", TensorProto.FLOAT, ["b", P, 3])],
+                  [_tensor("normals", TensorProto.FLOAT, ["b", 3]),
+                   helper.make_tensor_sequence_value_info("point_normals", TensorProto.FLOAT,
+                                                          None)],
+                  nodes, inits=[AXES],
+                  metadata={"hsurf.format": "1", "hsurf.patch_size": str(P),
+                            "hsurf.point_normals": "4"})
+    code = ("import sys, hsurf\n"
+            "try:\n    hsurf.Engine(sys.stdin.buffer.read())\n"
+            "except hsurf.ModelError as e:\n    print(e)\n")
+    done = subprocess.run([sys.executable, "-c", code], input=data, capture_output=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr.decode()
+    assert "model output 'point_normals' is not a tensor" in done.stdout.decode()
 
 
 def test_model_from_bytearray_and_memoryview(model_bytes):
@@ -682,6 +738,9 @@ def test_random_bytes_are_not_a_model():
                     inits=[AXES]), "has shape \\[\\?, 48\\]"),
     (lambda: _model([_tensor("patches", TensorProto.FLOAT, [4, P, 3])],
                     [_tensor("normals", TensorProto.FLOAT, [4, 3])], _sum_nodes(),
+                    inits=[AXES]), "dynamic batch"),
+    (lambda: _model([_tensor("patches", TensorProto.FLOAT, [0, P, 3])],
+                    [_tensor("normals", TensorProto.FLOAT, [0, 3])], _sum_nodes(),
                     inits=[AXES]), "dynamic batch"),
     (lambda: _model([_tensor("patches", TensorProto.FLOAT, ["b", P, 4])],
                     [_tensor("normals", TensorProto.FLOAT, ["b", 4])], _sum_nodes(),
@@ -793,6 +852,18 @@ def test_model_returning_no_usable_vector_gives_nan_rows(normal, sphere):
     assert np.isnan(per_point.estimate(sphere)).all()
     fast = hsurf.Engine(constant_normal_model(P, normal=normal, point_normals=M), mode="fast")
     assert np.isnan(fast.estimate(sphere)).all()
+
+
+@pytest.mark.parametrize("length", [1e-10, 1e19, 1e30, 3e38])
+def test_any_output_length_gives_the_unit_normal_in_both_modes(length, sphere):
+    """The contract takes vectors of any length: fast mode squared them in float32, which
+    overflows beyond about 1.8e19 (every row came back NaN)."""
+    model = constant_normal_model(P, normal=(0.0, 0.0, length), point_normals=M)
+    for mode in ("per-point", "fast"):
+        unit = hsurf.Engine(constant_normal_model(P, point_normals=M), mode=mode)
+        got = hsurf.Engine(model, mode=mode).estimate(sphere)
+        agree = np.abs(np.sum(got * unit.estimate(sphere), axis=1))  # signs are free
+        assert agree.min() > 1 - 1e-5, mode
 
 
 def test_model_returning_the_wrong_batch_is_an_inference_error(sphere):

@@ -87,6 +87,29 @@ def test_ctrl_c_in_standalone_smoothing_and_noise(job, sigint_deliverable):
     assert np.isfinite(hsurf.local_noise(small)).all()
 
 
+@pytest.mark.parametrize("phase", ["support of the indices", "smoothing"])
+def test_ctrl_c_with_a_large_smoothing_k(phase, sigint_deliverable):
+    """With fast_smoothing = 1024 a point's share of the work is a hundred times k = 8's: the
+    checks for Ctrl-C must not be spaced by a fixed number of points (they came 7-10 s late
+    in the support of the indices, 3.5 s in smoothing)."""
+    n = 400_000 if phase == "support of the indices" else 20_000
+    # A solid ball: its k-NN queries are slower than a surface's, as in the report.
+    points = np.random.default_rng(14).normal(size=(n, 3))
+    cloud = hsurf.Cloud(points, threads=2)
+    cloud.knn([0], 1)  # build the KD-tree first
+    engine = hsurf.Engine(constant_normal_model(P, point_normals=M), mode="fast", threads=2,
+                          fast_smoothing=1024)
+    merged = threading.Event()  # smoothing follows the last progress report of the merge
+    sent = _interrupt_after(0.3, None if phase == "support of the indices" else merged)
+    with pytest.raises(KeyboardInterrupt):
+        engine.estimate(cloud, indices=np.arange(0, n, 2),
+                        progress=lambda done, total: done == total and merged.set())
+    stopped = time.monotonic()
+    assert sent, "the run ended before the interrupt was sent"
+    assert phase == "smoothing" or not merged.is_set()
+    assert stopped - sent[0] < 0.5, f"took {stopped - sent[0]:.2f} s to stop"
+
+
 @pytest.mark.parametrize("mode", ["per-point", "fast"])
 def test_interrupted_engine_stays_usable(mode, sigint_deliverable):
     points, _ = noisy_sphere(300_000, seed=12)

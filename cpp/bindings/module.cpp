@@ -29,6 +29,14 @@ using namespace hsurf;
 
 namespace {
 
+// A Python str of UTF-8 `text`, with U+FFFD for bytes that are not UTF-8.
+py::str lenient_str(const std::string& text) {
+  PyObject* decoded =
+      PyUnicode_DecodeUTF8(text.data(), static_cast<Py_ssize_t>(text.size()), "replace");
+  if (!decoded) throw py::error_already_set();
+  return py::reinterpret_steal<py::str>(decoded);
+}
+
 // A Cloud plus its lazily built KD-tree, shared by Python objects that use it.
 class IndexedCloud {
  public:
@@ -202,9 +210,10 @@ PYBIND11_MODULE(_engine, m) {
   // Core exceptions become the classes of hsurf.errors (pure Python, so they can be documented,
   // pickled and caught without importing the extension).
   py::register_exception_translator([](std::exception_ptr p) {
+    // Messages may quote model bytes that are not UTF-8 (metadata, paths): decoded leniently.
     auto raise = [](const char* name, const char* what) {
       py::object cls = py::module_::import("hsurf.errors").attr(name);
-      PyErr_SetString(cls.ptr(), what);
+      PyErr_SetObject(cls.ptr(), lenient_str(what).ptr());
     };
     try {
       if (p) std::rethrow_exception(p);
@@ -347,7 +356,13 @@ PYBIND11_MODULE(_engine, m) {
           py::arg("data"), py::arg("threads") = 1, py::arg("device") = "cpu")
       .def_property_readonly("patch_size", &Model::patch_size)
       .def_property_readonly("point_normals", &Model::point_normals)
-      .def_property_readonly("metadata", &Model::metadata)
+      .def_property_readonly("metadata",
+                             [](const Model& m) {
+                               py::dict out;
+                               for (const auto& [key, value] : m.metadata())
+                                 out[lenient_str(key)] = lenient_str(value);
+                               return out;
+                             })
       .def_property_readonly("threads", [](const Model& m) { return m.options().threads; })
       .def_property_readonly("device", [](const Model& m) { return m.options().device; })
       .def(

@@ -107,12 +107,13 @@ void Engine::estimate_fast(const KnnIndex& index, const int64_t* queries, int64_
   } else {
     // The targets and their k nearest points, each once, in cloud order.
     std::vector<char> wanted(static_cast<size_t>(n), 0);
-    constexpr int64_t kChunk = 16384;
-    std::vector<int64_t> nbr(static_cast<size_t>(std::min(count, kChunk)) * k);
+    // About 2^19 neighbours between checks for Ctrl-C, whatever k.
+    const int64_t chunk = std::max<int64_t>(64, (int64_t{1} << 19) / k);
+    std::vector<int64_t> nbr(static_cast<size_t>(std::min(count, chunk)) * k);
     std::vector<float> d2(nbr.size());
-    for (int64_t start = 0; start < count; start += kChunk) {
+    for (int64_t start = 0; start < count; start += chunk) {
       control.check();
-      const int64_t b = std::min(kChunk, count - start);
+      const int64_t b = std::min(chunk, count - start);
       index.query(queries + start, b, k, nbr.data(), d2.data(), options_.threads);
       for (int64_t i = 0; i < b * k; ++i) wanted[static_cast<size_t>(nbr[i])] = 1;
     }
@@ -210,10 +211,13 @@ void Engine::merge_fast(const KnnIndex& index, const int64_t* queries, int64_t c
         const int64_t r = row[static_cast<size_t>(nbr[i * p + j])];
         if (r < 0) continue;
         const float* v = j == 0 ? &raw[i * 3] : &raw_points[(i * m + j) * 3];
-        Eigen::Vector3f world = rot * Eigen::Map<const Eigen::Vector3f>(v);
-        const float len = world.norm();
-        if (!(len > 1e-20f) || !std::isfinite(len)) continue;
-        world /= len;
+        // In double, as per-point mode: the contract allows any length (float32 squares
+        // overflow beyond about 1.8e19).
+        const Eigen::Vector3d turned =
+            rot.cast<double>() * Eigen::Map<const Eigen::Vector3f>(v).cast<double>();
+        const double len = turned.norm();
+        if (!(len > 1e-20) || !std::isfinite(len)) continue;
+        const Eigen::Vector3f world = (turned / len).cast<float>();
         const float d = Eigen::Map<const Eigen::Vector3f>(patch + j * 3).norm();
         const float t = reach_radius > 0.0f ? d / reach_radius : 0.0f;
         const float w = std::exp(-2.0f * t * t);

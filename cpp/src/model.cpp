@@ -182,7 +182,7 @@ void Model::check_contract() {
     if (tensor.GetElementType() != ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT)
       throw ModelError("model input 'patches' must be float32");
     if (shape.size() != 3 || (shape[1] >= 0 && shape[1] != patch_size_) ||
-        (shape[2] >= 0 && shape[2] != 3) || shape[0] > 0)
+        (shape[2] >= 0 && shape[2] != 3) || shape[0] >= 0)
       throw ModelError("model input 'patches' has shape " + describe_shape(shape) +
                        "; the contract needs [batch, " + std::to_string(patch_size_) +
                        ", 3] with a dynamic batch");
@@ -218,6 +218,8 @@ void Model::check_contract() {
     if (point_normals_ < 1 || point_normals_ > patch_size_)
       throw ModelError("metadata 'hsurf.point_normals' must be in [1, patch size]");
     auto info = s.GetOutputTypeInfo(i);  // must outlive the shape view below
+    if (info.GetONNXType() != ONNX_TYPE_TENSOR)
+      throw ModelError("model output 'point_normals' is not a tensor");
     auto tensor = info.GetTensorTypeAndShapeInfo();
     const auto shape = tensor.GetShape();
     if (tensor.GetElementType() != ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT || shape.size() != 3 ||

@@ -131,9 +131,9 @@ void local_noise(const KnnIndex& index, const int64_t* targets, int64_t count, f
     std::vector<uint32_t> nbr(static_cast<size_t>(k));
     std::vector<float> d2(nbr.size());
     for (int64_t c = first; c < last; ++c) {
-      if (control) control->check();
       const int64_t end = std::min(total, (c + 1) * kChunk);
       for (int64_t r = c * kChunk; r < end; ++r) {
+        if (control) control->check();  // per point: a row of a large k takes milliseconds
         index.query_one(targets ? targets[r] : r, k, nbr.data(), d2.data());
         out[r] = local_noise(points, nbr.data(), d2.data(), k);
       }
@@ -161,9 +161,9 @@ void smooth_normals(const KnnIndex& index, const float* normals, const int64_t* 
     std::vector<uint32_t> nbr(static_cast<size_t>(std::max(k, 1)));
     std::vector<float> d2(nbr.size());
     for (int64_t c = first; c < last; ++c) {
-      if (control) control->check();
       const int64_t end = std::min(total, (c + 1) * kChunk);
       for (int64_t r = c * kChunk; r < end; ++r) {
+        if (control) control->check();  // per point: a row of a large k takes milliseconds
         const int64_t q = targets ? targets[r] : r;
         const Eigen::Map<const Eigen::Vector3f> own(normals + q * 3);
         float* dst = out + r * 3;

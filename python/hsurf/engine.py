@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 from collections.abc import Callable
 from pathlib import Path
 
@@ -66,6 +67,20 @@ def _neighbour_count(value: object, name: str) -> int:
         raise InputError(f"{name} must be an integer in [0, {MAX_FAST_SMOOTHING}], not "
                          f"{value!r}")
     return int(value)
+
+
+def _check_model_file(path: Path) -> None:
+    """ModelError unless `path` is a regular file, naming what stands there instead."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise ModelError(f"model file not found: {path}") from None
+    except OSError as exc:
+        raise ModelError(f"model file {path}: {exc.strerror}") from None
+    if stat.S_ISDIR(mode):
+        raise ModelError(f"model path {path} is a folder, not an ONNX file")
+    if not stat.S_ISREG(mode):
+        raise ModelError(f"model path {path} is not a regular file (a device or pipe?)")
 
 
 class Engine:
@@ -150,9 +165,9 @@ class Engine:
             native = _engine.Model.from_bytes(bytes(model), threads=self.threads, device=device)
         elif isinstance(model, (str, os.PathLike)):
             self.model_path = Path(model)
-            if not self.model_path.is_file():
-                raise ModelError(f"model file not found: {self.model_path}")
-            native = _engine.Model.from_file(str(self.model_path), threads=self.threads,
+            _check_model_file(self.model_path)
+            # As bytes: a Linux file name need not be valid UTF-8.
+            native = _engine.Model.from_file(os.fsencode(self.model_path), threads=self.threads,
                                              device=device)
         else:
             raise InputError(f"model must be a path, bytes or None, not {type(model).__name__}")
@@ -270,7 +285,9 @@ class Engine:
 
         Args:
             points: (N, 3) coordinates, or a :class:`Cloud` (reuses its KD-tree).
-            indices: optional (B,) integer indices of the points to estimate.
+            indices: optional (B,) integer indices of the points to estimate. In fast mode
+                the patches cover these points only, so their rows can differ from a
+                whole-cloud run's (per-point mode's do not).
             progress: optional ``progress(done, total)`` called from the calling thread.
         Returns:
             (N, 3) or (B, 3) float32 unit normals. Rows are NaN where all neighbours of the
