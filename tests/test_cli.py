@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 import subprocess
 import sys
 
@@ -425,6 +427,27 @@ def test_output_through_a_link_replaces_the_file_it_names(tmp_path, model, spher
     assert (tmp_path / "s.las").is_symlink()
     assert "normals" in hsurf.read(data / "s.las")[1]
     assert sorted(p.name for p in data.iterdir()) == ["s.las", "scan.ply"]
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".las"])
+def test_an_output_that_is_a_pipe_or_device_is_refused_before_any_work(tmp_path, model,
+                                                                      sphere, capsys, suffix):
+    """The rename ending an atomic write replaced a pipe or device (a link to /dev/null run
+    as root replaced /dev/null) with a regular file; such a target is now refused."""
+    source = sphere[0]
+    if suffix == ".las":  # the out-of-core LAS path
+        source = tmp_path / "in.las"
+        source.write_bytes(shared_data("las", "simple.las").read_bytes())
+    pipe = tmp_path / f"pipe{suffix}"
+    os.mkfifo(pipe)
+    link = tmp_path / f"link{suffix}"
+    link.symlink_to(pipe)
+    for target in (pipe, link):
+        assert run("normals", source, "-o", target, "--model", model, "--quiet") == 2
+        assert f"{pipe}: is not a regular file (a device, pipe or socket)" in error_line(capsys)
+        assert stat.S_ISFIFO(os.stat(pipe).st_mode) and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        {"model.onnx", "sphere.xyz", source.name, pipe.name, link.name})
 
 
 def test_full_disk_in_las_to_las_is_a_one_line_error(tmp_path, model):

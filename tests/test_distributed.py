@@ -6,6 +6,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import stat
 import threading
 import time
 from collections import Counter
@@ -306,6 +307,21 @@ def test_a_tile_that_always_fails_is_reported_and_the_others_complete(data, clie
     assert failed["truncated.las"].attempts == 1
     assert not (out / "truncated.las").exists() and not (out / "garbage.las").exists()
     assert_equals_reference(data, out, TILES)
+
+
+def test_a_pipe_in_the_way_of_an_output_fails_that_file_before_any_work(data, tmp_path):
+    """A pipe (or device) where a file's output goes would be replaced by the output's
+    rename: that file fails on the client, and the pipe stays."""
+    out = tmp_path / "out"
+    out.mkdir()
+    os.mkfifo(out / "simple.las")
+    summary = process_tiles(data.tiles, out, model=data.model, workers=1,
+                            memory_budget_mb=BUDGET)
+    (failure,) = summary.failed
+    assert failure.input.name == "simple.las" and failure.attempts == 1
+    assert "simple.las: is not a regular file" in failure.error and not failure.traceback
+    assert sorted(r.input.name for r in summary.done) == TILES
+    assert stat.S_ISFIFO(os.stat(out / "simple.las").st_mode)
 
 
 def test_a_folder_in_the_way_of_an_output_fails_that_file_before_any_work(data, tmp_path):

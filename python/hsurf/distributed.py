@@ -81,7 +81,7 @@ from .engine import (
 )
 from .errors import InputError, ModelError, PointCloudFileError, require
 from .io import las as las_io
-from .io.atomic import atomic_output, temporary_prefix
+from .io.atomic import atomic_output, check_replaceable, temporary_prefix
 from .trajectory import TimeSpan, Trajectory
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
@@ -681,10 +681,14 @@ class _Orchestrator:
             cells = _cells(f, self.context["split_points"])
             self.state[i].cells = cells
             dst = out / Path(f["path"]).name
-            if dst.is_dir():  # its output could not replace it: fail it before any work
+            try:  # a folder or device in its place: fail the file before any work
+                check_replaceable(dst)
+                in_the_way = None
+            except PointCloudFileError as exc:
+                in_the_way = f"{exc}; move it away"
+            if in_the_way:
                 self.state[i].failed = True
-                self.failed[f["path"]] = TileFailure(
-                    Path(f["path"]), f"{dst}: is a folder, not a file name; move it away", 1)
+                self.failed[f["path"]] = TileFailure(Path(f["path"]), in_the_way, 1)
                 self._report()
             elif _output_valid(self.context, f, cells):
                 self.skipped.append(Path(f["path"]))

@@ -49,7 +49,7 @@ from .cloud import Cloud
 from .engine import DEFAULT_MEMORY_BUDGET_MB, Engine
 from .errors import InputError, PointCloudFileError
 from .io import las as las_io
-from .io.atomic import atomic_output, no_folder, temporary_prefix
+from .io.atomic import atomic_output, check_destination, temporary_prefix
 from .trajectory import TimeSpan, Trajectory
 
 __all__ = ["NORMAL_DIMENSIONS", "SceneSummary", "estimate_tiled", "process_las"]
@@ -191,9 +191,8 @@ def process_las(
         raise PointCloudFileError(f"{dst}: output must be .las or .laz")
     if not src.is_file():
         raise PointCloudFileError(f"{src}: no such file")
+    check_destination(dst)
     folder = dst.parent if str(dst.parent) else Path(".")
-    if not folder.is_dir():
-        raise no_folder(dst, folder)
     las_io.check_laz_backend(dst)
     if orient not in (None, "none", "viewpoint", "mst", "up"):
         raise InputError(f"orient must be None, 'viewpoint', 'mst' or 'up', not {orient!r}")

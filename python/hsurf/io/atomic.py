@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,15 +50,31 @@ def _through_links(path: Path) -> Path:
     return Path(os.path.realpath(path)) if path.is_symlink() else path
 
 
+def check_replaceable(path: Path) -> None:
+    """Refuses a `path` holding something other than a regular file: the rename that ends an
+    atomic write would replace a folder, device or pipe (a root process can replace
+    /dev/null)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return  # nothing there (or unreachable: creating the file names the problem)
+    if stat.S_ISDIR(mode):
+        raise PointCloudFileError(f"{path}: is a folder, not a file name")
+    if not stat.S_ISREG(mode):
+        raise PointCloudFileError(
+            f"{path}: is not a regular file (a device, pipe or socket); output is written to "
+            "a temporary file and renamed over its target, so give a file name")
+
+
 def check_destination(path: str | os.PathLike[str]) -> None:
     """Checks before any work that a file can be written at `path`: its folder exists and a
-    file can be created in it, and `path` is not a folder. Raises PointCloudFileError."""
+    file can be created in it, and `path` is not a folder, device or pipe. Raises
+    PointCloudFileError."""
     path = _through_links(Path(path))
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise no_folder(path, folder)
-    if path.is_dir():
-        raise PointCloudFileError(f"{path}: is a folder, not a file name")
+    check_replaceable(path)
     try:  # a folder this process may not write to (whatever the permission bits say)
         with tempfile.NamedTemporaryFile(prefix=temporary_prefix(path.name), dir=folder):
             pass
@@ -78,6 +95,7 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise no_folder(path, folder)
+    check_replaceable(path)
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=temporary_prefix(path.name),
                                         suffix=f".tmp{path.suffix}", dir=folder)
