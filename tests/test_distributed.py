@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing
 import os
@@ -19,6 +20,7 @@ import pytest
 import hsurf
 from hsurf import cli
 from hsurf.distributed import WORK_FOLDER, Summary, find_inputs, process_tiles
+from hsurf.io import las as las_io
 from hsurf.scene import NORMAL_DIMENSIONS, process_las
 
 from conftest import shared_data
@@ -506,6 +508,117 @@ def test_sigint_to_the_client_alone_stops_the_pool_at_once(tmp_path, own_scratch
     while running(children) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not running(children)
+
+
+def test_a_killed_client_takes_its_workers_and_its_run_folder_goes_next_time(tmp_path):
+    """SIGKILL of the client alone (the OOM killer, kill -9): its pool workers used to wait
+    for tasks forever, and its .hsurf/run-* folder (with the task scratch) stayed for good."""
+    import subprocess
+    import sys
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "lone-star.laz").write_bytes(shared_data("las", "lone-star.laz").read_bytes())
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "hsurf", "normals", str(folder), "-o", str(out),
+               "--workers", "1", "--threads", "1"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not list(out.rglob("*.hsurf-task")) and process.poll() is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.05)
+    children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
+    assert children and process.poll() is None, "the run ended before it could be killed"
+    process.kill()
+    process.wait()
+    (dead_run,) = (out / WORK_FOLDER).glob("run-*")
+    deadline = time.monotonic() + 15
+    while running(children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not running(children), "the pool's workers outlived their client"
+    # A run folder whose client is alive stays (this process's own pid stands in for one).
+    live = out / WORK_FOLDER / "run-live"
+    live.mkdir()
+    context = json.loads((dead_run / "context.json").read_text())
+    context["client"]["pid"] = os.getpid()
+    (live / "context.json").write_text(json.dumps(context))
+    (folder / "lone-star.laz").unlink()  # a short second run: only its cleanup matters here
+    (folder / "simple.las").write_bytes(shared_data("las", "simple.las").read_bytes())
+    summary = process_tiles(folder, out, workers=1, memory_budget_mb=BUDGET,
+                            model=_tiny_model())
+    assert summary.ok
+    assert sorted(p.name for p in (out / WORK_FOLDER).glob("run-*")) == ["run-live"]
+
+
+def test_inputs_in_different_coordinate_systems_are_not_one_scene(tmp_path):
+    """Two tiles stating UTM zones 10N and 11N (whose numbers overlap) were merged into one
+    scene without a word, each tile's points the other's halo. Files stating no system, or
+    the same one, still run together."""
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+
+    zone10 = ('PROJCS["WGS 84 / UTM zone 10N",GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID['
+              '"WGS 84",6378137,298.257223563]]],PROJECTION["Transverse_Mercator"],PARAMETER['
+              '"central_meridian",-123],UNIT["metre",1],AUTHORITY["EPSG","32610"]]')
+    zone11 = zone10.replace("10N", "11N").replace("-123", "-117").replace("32610", "32611")
+    gen = np.random.default_rng(0)
+
+    def tile(path: Path, x0: float, wkt: str | None) -> None:
+        header = laspy.LasHeader(point_format=6, version="1.4")
+        header.scales, header.offsets = [0.001] * 3, [500000.0, 4900000.0, 0.0]
+        if wkt is not None:
+            header.vlrs.append(WktCoordinateSystemVlr(wkt))
+            header.global_encoding.wkt = True
+        las = laspy.LasData(header)
+        las.x = 500000 + x0 + gen.uniform(0, 50, 500)
+        las.y, las.z = 4900000 + gen.uniform(0, 50, 500), gen.normal(size=500) * 0.01
+        las.write(path)
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    tile(folder / "a.las", 0, zone10)
+    tile(folder / "b.las", 45, zone11)
+    tile(folder / "c.las", 90, None)
+    model = _tiny_model()
+    with pytest.raises(hsurf.InputError, match=r"a.las and .*b.las state different coordinate "
+                                               r'systems \("WGS 84 / UTM zone 10N" and '
+                                               r'"WGS 84 / UTM zone 11N"\).*--independent'):
+        process_tiles(folder, tmp_path / "out", model=model, workers=1)
+    assert not (tmp_path / "out").exists()
+    summary = process_tiles(folder, tmp_path / "apart", model=model, workers=1,
+                            independent=True)
+    assert summary.ok and len(summary.done) == 3
+    tile(folder / "b.las", 45, " " + zone10 + "\0")  # the same system, padded differently
+    summary = process_tiles(folder, tmp_path / "together", model=model, workers=1)
+    assert summary.ok and len(summary.done) == 3
+    systems = {}
+    for name in ("autzen_trim.las", "lone-star.laz", "simple.las"):  # GeoTIFF keys, or none
+        with laspy.open(shared_data("las", name)) as reader:
+            systems[name] = las_io.CoordinateSystem.of(reader.header)
+    assert systems["lone-star.laz"].name == "EPSG:4326"
+    assert systems["simple.las"].name == "none stated"
+    assert systems["lone-star.laz"].differs_from(systems["autzen_trim.las"])
+    assert not systems["simple.las"].differs_from(systems["autzen_trim.las"])
+    with laspy.open(shared_data("las", "autzen_trim.las")) as reader:
+        assert not las_io.CoordinateSystem.of(reader.header).differs_from(
+            systems["autzen_trim.las"])
+
+
+def test_an_unreachable_scheduler_leaves_no_output_folder(data, tmp_path):
+    pytest.importorskip("distributed")
+    import dask
+
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}), \
+            pytest.raises(hsurf.InputError, match="cannot connect to the Dask scheduler"):
+        process_tiles(data.tiles, tmp_path / "out", model=data.model,
+                      scheduler="tcp://127.0.0.1:1")
+    assert not (tmp_path / "out").exists()
+
+
+def _tiny_model() -> bytes:
+    from hsurf.testing import constant_normal_model
+
+    return constant_normal_model(P)
 
 
 def running(pids: list[str]) -> list[str]:

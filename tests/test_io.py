@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import struct
 import time
 import warnings
@@ -742,6 +743,41 @@ def test_a_point_count_reaching_into_the_extended_records_is_refused(tmp_path):
     with pytest.raises(PointCloudFileError, match="lying.las: lying header: it declares 3500 "
                                                   "points .* its extended records begin"):
         hsurf.read(tmp_path / "lying.las")
+
+
+@pytest.mark.parametrize("field, value, message", [
+    (131, 0.0, "X scale 0 and offset 0 must be finite, the scale non-zero"),
+    (139, float("nan"), "Y scale nan"),
+    (155, float("inf"), "X scale 0.001 and offset inf"),
+    (171, float("nan"), "Z scale 0.001 and offset nan"),
+    (131, 1e300, "X scale 1e\\+300 makes coordinates overflow"),
+])
+def test_damaged_scales_and_offsets_are_refused_in_every_path(tmp_path, pca_model_bytes, field,
+                                                            value, message):
+    """A NaN or infinite scale or offset gave a traceback, a scale of 0 wrote normals of a
+    cloud whose x were all equal, and 1e300 was called too few points."""
+    laspy = pytest.importorskip("laspy")
+    from hsurf.distributed import process_tiles
+    from hsurf.scene import process_las
+
+    las = laspy.LasData(laspy.LasHeader(point_format=1, version="1.2"))
+    las.header.scales = [0.001, 0.001, 0.001]
+    gen = np.random.default_rng(0)
+    las.x, las.y, las.z = gen.uniform(0, 30, (3, 500))
+    las.write(tmp_path / "good.las")
+    raw = bytearray((tmp_path / "good.las").read_bytes())
+    struct.pack_into("<d", raw, field, value)  # scales at 131/139/147, offsets at 155/163/171
+    (tmp_path / "in").mkdir()
+    bad = tmp_path / "in" / "bad.las"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(PointCloudFileError, match=f"bad.las: damaged header: its {message}"):
+        hsurf.read(bad)
+    model = pca_model_bytes(16)
+    with pytest.raises(PointCloudFileError, match=message):
+        process_las(bad, tmp_path / "out.las", hsurf.Engine(model, threads=1))
+    summary = process_tiles(tmp_path / "in", tmp_path / "tiles", model=model, workers=1)
+    (failure,) = summary.failed
+    assert re.search(message, failure.error) and not (tmp_path / "out.las").exists()
 
 
 def test_out_of_range_integers_and_garbled_npy_headers(tmp_path):

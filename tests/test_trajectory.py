@@ -86,6 +86,20 @@ def test_read_from_files(tmp_path):
     trajectory = hsurf.Trajectory.read(tmp_path / "time_first.csv")
     np.testing.assert_array_equal(trajectory.times, times)
     np.testing.assert_array_equal(trajectory.positions, wavy)
+    # x y z t of an eastbound drive (x increases) with a little disorder in its times: two
+    # rows swapped are sorted, a repeated time is named (both were taken for t x y z).
+    swapped = table.copy()
+    swapped[[6, 7], 3] = swapped[[7, 6], 3]
+    np.savetxt(tmp_path / "swapped.txt", swapped, fmt="%.17g")
+    trajectory = hsurf.Trajectory.read(tmp_path / "swapped.txt")
+    np.testing.assert_array_equal(trajectory.times, times)
+    np.testing.assert_array_equal(trajectory.positions[[0, 5, 8]], positions[[0, 5, 8]])
+    repeated = table.copy()
+    repeated[7, 3] = repeated[6, 3]
+    np.savetxt(tmp_path / "repeated.txt", repeated, fmt="%.17g")
+    with pytest.raises(PointCloudFileError, match="repeated.txt: trajectory samples 1 times "
+                                                  "repeat a time"):
+        hsurf.Trajectory.read(tmp_path / "repeated.txt")
     (tmp_path / "one.txt").write_text("1 2 3 4\n")
     with pytest.raises(PointCloudFileError, match="one.txt: a trajectory needs at least 2"):
         hsurf.Trajectory.read(tmp_path / "one.txt")

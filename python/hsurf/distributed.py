@@ -284,7 +284,7 @@ def process_tiles(
                                float(memory_budget_mb) / 4)
     mode, fast_coverage = engine.mode, engine.fast_coverage
     options["mode"] = mode
-    files, failed = _build_index(paths)
+    files, failed = _build_index(paths, independent)
     if files:
         _budget({"memory_budget_mb": float(memory_budget_mb)}, engine, files)
     untimed = [f["path"] for f in files if not f["gps_time"]]
@@ -292,47 +292,55 @@ def process_tiles(
         raise InputError(f"orienting by a trajectory needs each point's gps_time; "
                          f"{len(untimed)} input(s) have a point format without it: "
                          f"{', '.join(untimed[:3])}{' ...' if len(untimed) > 3 else ''}")
-    out.mkdir(exist_ok=True)
-    work = out / WORK_FOLDER
-    for sub in ("done", "parts"):
-        (work / sub).mkdir(parents=True, exist_ok=True)
-    model_ref = _model_reference(model, data, work)
-    run_dir = work / f"run-{uuid.uuid4().hex[:12]}"
-    run_dir.mkdir()
-    scratch = Path(scratch_dir).resolve() if scratch_dir is not None else run_dir
-    context = {
-        "format": _FORMAT,
-        "output_dir": str(out),
-        "files": files,
-        "model": model_ref,
-        "engine": {"threads": int(threads_per_worker),
-                   "memory_budget_mb": float(memory_budget_mb) / 4, "mode": mode,
-                   "fast_coverage": int(fast_coverage), "fast_smoothing": int(fast_smoothing),
-                   "fast_smoothing_min": int(fast_smoothing_min)},
-        "memory_budget_mb": float(memory_budget_mb),
-        "options": options,
-        "independent": bool(independent),
-        "split_points": int(split_points),
-        "scratch": str(scratch),
-        "run": run_dir.name,
-    }
-    if isinstance(viewpoint, Trajectory):  # read by the workers, from the shared folder
-        context["trajectory"] = str(run_dir / "trajectory.npy")
-        np.save(context["trajectory"], np.column_stack([viewpoint.times, viewpoint.positions]))
-    context_path = run_dir / "context.json"
-    _write_json(context_path, context)
-    runner = _Orchestrator(context, str(context_path), retries, progress)
-    for failure in failed:
-        runner.fail_now(failure)
+    # Connected before the output folder is made: an unreachable scheduler leaves nothing.
+    backend = _backend(scheduler, workers, threads_per_worker, retries)
+    run_dir = scratch = None
     try:
-        runner.plan()
-        with _backend(scheduler, workers, threads_per_worker, retries) as backend:
+        with backend:  # left (its processes stopped) before the run's folders are removed
+            out.mkdir(exist_ok=True)
+            work = out / WORK_FOLDER
+            for sub in ("done", "parts"):
+                (work / sub).mkdir(parents=True, exist_ok=True)
+            _remove_dead_runs(work)
+            model_ref = _model_reference(model, data, work)
+            run_dir = work / f"run-{uuid.uuid4().hex[:12]}"
+            run_dir.mkdir()
+            scratch = Path(scratch_dir).resolve() if scratch_dir is not None else run_dir
+            context = {
+                "format": _FORMAT,
+                "output_dir": str(out),
+                "files": files,
+                "model": model_ref,
+                "engine": {"threads": int(threads_per_worker),
+                           "memory_budget_mb": float(memory_budget_mb) / 4, "mode": mode,
+                           "fast_coverage": int(fast_coverage),
+                           "fast_smoothing": int(fast_smoothing),
+                           "fast_smoothing_min": int(fast_smoothing_min)},
+                "memory_budget_mb": float(memory_budget_mb),
+                "options": options,
+                "independent": bool(independent),
+                "split_points": int(split_points),
+                "scratch": str(scratch),
+                "run": run_dir.name,
+                "client": {"host": socket.gethostname(), "pid": os.getpid()},
+            }
+            if isinstance(viewpoint, Trajectory):  # read by the workers, from the shared folder
+                context["trajectory"] = str(run_dir / "trajectory.npy")
+                np.save(context["trajectory"],
+                        np.column_stack([viewpoint.times, viewpoint.positions]))
+            context_path = run_dir / "context.json"
+            _write_json(context_path, context)
+            runner = _Orchestrator(context, str(context_path), retries, progress)
+            for failure in failed:
+                runner.fail_now(failure)
+            runner.plan()
             runner.run(backend)
     finally:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        if scratch != run_dir:
-            _remove_task_folders(scratch, run_dir.name)
-        _remove_stale_temporaries(out, [Path(f["path"]).name for f in files])
+        if run_dir is not None:
+            shutil.rmtree(run_dir, ignore_errors=True)
+            if scratch != run_dir:
+                _remove_task_folders(scratch, run_dir.name)
+            _remove_stale_temporaries(out, [Path(f["path"]).name for f in files])
     return Summary(tuple(runner.done), tuple(runner.skipped),
                    tuple(sorted(runner.failed.values(), key=lambda f: str(f.input))),
                    time.perf_counter() - start, mode)
@@ -427,10 +435,14 @@ def _model_reference(model: str | os.PathLike[str] | bytes | None, data: bytes,
     return {"path": path, "sha256": digest}
 
 
-def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFailure]]:
-    """Header facts of every input (point count, widened box, stat, global index offset)."""
+def _build_index(paths: list[Path], independent: bool
+                 ) -> tuple[list[dict[str, Any]], list[TileFailure]]:
+    """Header facts of every input (point count, widened box, stat, global index offset).
+    Unless the files are `independent`, InputError when two state different coordinate
+    systems: their points would serve as each other's halos."""
     laspy = scene._import_laspy()
     files, failed = [], []
+    systems: list[tuple[Path, las_io.CoordinateSystem]] = []
     offset = 0
     for path in paths:
         try:
@@ -444,9 +456,19 @@ def _build_index(paths: list[Path]) -> tuple[list[dict[str, Any]], list[TileFail
                 scales = np.abs(np.asarray(header.scales, float))
                 record = int(header.point_format.size)
                 timed = "gps_time" in header.point_format.dimension_names
+                system = las_io.CoordinateSystem.of(header)
         except Exception as exc:  # noqa: BLE001 - any unreadable header is reported
             failed.append(TileFailure(path, f"cannot read the LAS header: {_describe(exc)}", 1))
             continue
+        other = next(((p, s) for p, s in systems if s.differs_from(system)), None)
+        if other is not None and not independent:
+            raise InputError(
+                f"{other[0]} and {path} state different coordinate systems ({other[1].name} "
+                f"and {system.name}); a tiles run takes its inputs as one scene, each file "
+                "borrowing its neighbours' points, so reproject them to one system or process "
+                "them independently (independent=True, --independent)")
+        if system.wkt or system.geotiff:
+            systems.append((path, system))
         if n and not (np.isfinite(lo).all() and np.isfinite(hi).all() and np.all(lo <= hi)):
             failed.append(TileFailure(path, f"the LAS header's bounds are invalid ({lo}, {hi})",
                                       1))
@@ -595,6 +617,29 @@ def _remove_stale_temporaries(out: Path, names: list[str]) -> None:
         done = out / WORK_FOLDER / "done"
         for stale in done.glob(f"{glob.escape(temporary_prefix(name + '.json'))}*.tmp.json"):
             stale.unlink(missing_ok=True)
+
+
+def _remove_dead_runs(work: Path) -> None:
+    """The run folders (and task scratch) of earlier runs whose client was killed before it
+    could remove them (SIGKILL, the OOM killer), where that client ran on this machine and no
+    longer lives."""
+    host = socket.gethostname()
+    for run_dir in work.glob("run-*"):
+        context = _read_json(run_dir / "context.json")
+        client = (context or {}).get("client")
+        if not isinstance(client, dict) or client.get("host") != host:
+            continue  # another machine's (or an older version's) run: not ours to judge
+        try:
+            os.kill(int(client["pid"]), 0)
+            continue  # still running
+        except ProcessLookupError:
+            pass
+        except (OSError, KeyError, TypeError, ValueError):
+            continue
+        scratch = Path(str(context.get("scratch", run_dir)))
+        if scratch != run_dir:
+            _remove_task_folders(scratch, run_dir.name)
+        shutil.rmtree(run_dir, ignore_errors=True)
 
 
 def _task_folder(context: dict[str, Any], name: str) -> Path:
@@ -880,7 +925,8 @@ class _PoolBackend(_Backend):
     def _new(self) -> ProcessPoolExecutor:
         # spawn: the client may already run ONNX Runtime threads, which fork would copy badly
         return ProcessPoolExecutor(max_workers=int(self.capacity),
-                                   mp_context=multiprocessing.get_context("spawn"))
+                                   mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_exit_with_parent, initargs=(os.getpid(),))
 
     def submit(self, context_path: str, job: _Job) -> Any:
         return self.pool.submit(_run_job, context_path, job.kind, job.file, job.part)
@@ -917,6 +963,17 @@ class _PoolBackend(_Backend):
 
     def close(self) -> None:
         self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Run in each pool worker: ends it within a second of its client's death (a killed
+    client cannot stop its workers, which would otherwise wait for tasks forever)."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="hsurf-parent-watch", daemon=True).start()
 
 
 def _backend(scheduler: Any, workers: int | None, threads: int, retries: int) -> _Backend:

@@ -61,8 +61,9 @@ NORMAL_DIMENSIONS = ("NormalX", "NormalY", "NormalZ")
 #: the sorted copies, the native float32 copy and KD-tree, results. Measured, then rounded up.
 TILE_BYTES_PER_POINT = 200
 
-#: Memory per point of ``orient="mst"``, which runs on the whole scene at once (measured).
-MST_BYTES_PER_POINT = 700
+#: Memory per point of ``orient="mst"``, which runs on the whole scene at once (707 bytes
+#: measured at 1M points, rounded up).
+MST_BYTES_PER_POINT = 768
 
 _RECORD = np.dtype([("xyz", "<f8", (3,)), ("idx", "<i8")])  # a spilled point
 _PIECE = 1 << 18  # points per block of in-memory work (bounds float64 temporaries)

@@ -100,8 +100,12 @@ class Trajectory:
                     f"{', '.join(TIME_NAMES)}, or the only other column); it has "
                     f"{', '.join(columns) or 'none'}") from None
             times = np.asarray(attributes[columns[0]], dtype=np.float64)
+            # A time first (t x y z) would leave heights as the times: far from sorted. A
+            # few steps back or repeated are only a file's disorder (the constructor sorts
+            # it, or names the repeated time).
             first = points[:, 0]
-            if len(first) > 2 and np.all(np.diff(first) > 0) and np.any(np.diff(times) <= 0):
+            if (len(first) > 2 and np.all(np.diff(first) > 0)
+                    and np.mean(np.diff(times) <= 0) > 0.25):
                 raise PointCloudFileError(
                     f"{path}: its first column increases throughout and its last does not: "
                     "is the time first (t x y z)? hsurf takes x y z t without a header; "

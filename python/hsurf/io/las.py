@@ -125,9 +125,21 @@ def check_record_counts(path: Path) -> None:
 
 
 def check_point_data(path: Path, header: Any) -> None:
-    """Refuses an uncompressed file shorter than the points its header declares, counting
-    only the bytes before its extended records (LAS 1.4 EVLRs) and internal waveform data
-    (LAS 1.3+), which would otherwise be read as points."""
+    """Refuses a header whose scales or offsets are not finite, a scale of 0 (every point
+    would share that coordinate) or scales whose integer range overflows; and an uncompressed
+    file shorter than the points its header declares, counting only the bytes before its
+    extended records (LAS 1.4 EVLRs) and internal waveform data (LAS 1.3+), which would
+    otherwise be read as points."""
+    for axis, scale, offset in zip("XYZ", header.scales, header.offsets, strict=True):
+        scale, offset = float(scale), float(offset)
+        if not (math.isfinite(scale) and math.isfinite(offset) and scale != 0):
+            raise PointCloudFileError(
+                f"{path}: damaged header: its {axis} scale {scale:g} and offset {offset:g} "
+                "must be finite, the scale non-zero")
+        if not math.isfinite(abs(scale) * 2.0**31 + abs(offset)):
+            raise PointCloudFileError(
+                f"{path}: damaged header: its {axis} scale {scale:g} makes coordinates "
+                "overflow")
     if header.are_points_compressed:
         return
     declared = int(header.point_count)
@@ -148,6 +160,48 @@ def check_point_data(path: Path, header: Any) -> None:
             raise PointCloudFileError(
                 f"{path}: lying header: it declares {declared} points ({need} bytes with the "
                 f"header) but its {what} begin at byte {start}")
+
+
+@dataclass(frozen=True)
+class CoordinateSystem:
+    """What a LAS header states about its coordinate system, for comparing files: each of
+    its WKT and GeoTIFF records normalised (None where absent), and a short name."""
+
+    wkt: str | None
+    geotiff: tuple | None
+    name: str
+
+    @classmethod
+    def of(cls, header: Any) -> CoordinateSystem:
+        records = [*header.vlrs, *(header.evlrs or [])]
+        wkt = next((" ".join(str(r.string).replace("\0", " ").split()) for r in records
+                    if type(r).__name__ == "WktCoordinateSystemVlr"), None) or None
+        keys = next((r for r in records if type(r).__name__ == "GeoKeyDirectoryVlr"), None)
+        geotiff = None
+        if keys is not None:
+            params = tuple(  # laspy holds the doubles as ctypes, which compare by identity
+                tuple(getattr(v, "value", v)
+                      for v in (getattr(r, "doubles", None) or getattr(r, "strings", None) or ()))
+                for r in records
+                if type(r).__name__ in ("GeoDoubleParamsVlr", "GeoAsciiParamsVlr"))
+            geotiff = (tuple((k.id, k.tiff_tag_location, k.count, k.value_offset)
+                             for k in keys.geo_keys), params)
+        name = "none stated"
+        if wkt:
+            quoted = wkt.split('"')
+            name = f'"{quoted[1]}"' if len(quoted) > 2 else "a WKT"
+        elif geotiff:
+            codes = {key[0]: key[3] for key in geotiff[0] if key[1] == 0}
+            code = codes.get(3072, codes.get(2048))  # projected, else geographic
+            name = f"EPSG:{code}" if code not in (None, 0, 32767) else "GeoTIFF keys"
+        return cls(wkt, geotiff, name)
+
+    def differs_from(self, other: CoordinateSystem) -> bool:
+        """True when both state the same kind of record (WKT, or GeoTIFF keys) and those
+        differ; files that state none, or different kinds, cannot be compared."""
+        if self.wkt and other.wkt:
+            return self.wkt != other.wkt
+        return bool(self.geotiff and other.geotiff and self.geotiff != other.geotiff)
 
 
 def edit_extra_dims(header: Any, add: list[Any] | tuple = (), remove: list[str] | tuple = ()
