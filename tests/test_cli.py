@@ -644,6 +644,35 @@ def test_info_on_the_default_model_cuts_long_values(capsys):
     assert len(metadata["hsurf.training"]) > 1000 and len(metadata["hsurf.patch_size"]) < 10
 
 
+def test_a_reader_that_closes_the_pipe_ends_the_run_quietly():
+    """`hsurf info | head -1`: the reader is gone before the output is written. It printed
+    'hsurf: error: Broken pipe' and exited 2."""
+    process = subprocess.Popen([sys.executable, "-m", "hsurf", "info"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    process.stdout.close()
+    err = process.stderr.read().decode()
+    assert process.wait(timeout=120) == 141 and err == "", err
+
+
+def test_the_listed_normal_outputs_are_those_that_work(tmp_path, model, sphere, capsys):
+    """The help and the errors list every format that stores normals (.csv and .pts were
+    missing), from the format registry."""
+    from hsurf.io.formats import normal_outputs
+
+    listed = normal_outputs().replace(" or ", ", ").split(", ")
+    assert {".csv", ".pts", ".e57", ".las", ".laz"} <= set(listed)
+    for suffix in listed:
+        if suffix in (".e57", ".laz"):
+            continue  # optional backends; covered in tests/test_e57.py and tests/test_io.py
+        assert run("normals", sphere[0], "-o", tmp_path / f"out{suffix}", "--model", model,
+                   "--quiet") == 0, suffix
+        assert hsurf.read(tmp_path / f"out{suffix}")[1]["normals"].shape == (2000, 3)
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        run("normals", "--help")
+    assert normal_outputs() in " ".join(capsys.readouterr().out.split())
+
+
 def test_a_missing_optional_package_is_a_one_line_error(tmp_path, monkeypatch, capsys):
     """hsurf train / export without torch (a plain `pip install .`) name the extra to install."""
     import importlib.util

@@ -49,6 +49,16 @@ def _terminate_like_ctrl_c() -> None:
         pass
 
 
+def _stdout_to_devnull() -> None:
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as the `hsurf` program, not called from Python
         _accept_ctrl_c()
@@ -59,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     except HsurfError as exc:
         print(f"hsurf: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of the output went away (`hsurf info | head -1`)
+        if argv is None:  # no flush at exit into the closed pipe (another error)
+            _stdout_to_devnull()
+        return 141  # 128 + SIGPIPE, as the shell reports a writer stopped by it
     except OSError as exc:  # the system refused a path (too long a name, no permission...)
         where = f"{exc.filename}: " if exc.filename else ""
         if exc.filename2:

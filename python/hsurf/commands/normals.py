@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io.formats import normal_outputs
 from ._argtypes import non_negative_int, positive_float, positive_int
 from ._mode import resolve_mode
 
@@ -59,8 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              ".e57; "
                              "or LAS/LAZ tiles: several files, folders or quoted glob patterns")
     parser.add_argument("-o", "--output", type=_path, required=True,
-                        help="result with normals: .ply .las .laz .pcd .e57 .xyz .txt .npy; for "
-                             "tiles, the output folder")
+                        help=f"result with normals: {normal_outputs()}; for tiles, the "
+                             "output folder")
     parser.add_argument("--model", type=Path, default=None,
                         help="ONNX model (default: the one shipped with hsurf)")
     parser.add_argument("--threads", type=positive_int, default=None,
@@ -243,7 +244,8 @@ def run(args: argparse.Namespace) -> int:
     if output_format.finite_only and not finite.all():
         raise InputError(
             f"{args.input}: {int((~finite).sum())} points have NaN or infinite coordinates, "
-            f"which {args.output.suffix} cannot store; write .ply, .pcd, .xyz or .npy instead"
+            f"which {args.output.suffix} cannot store; write "
+            f"{normal_outputs(non_finite=True)} instead"
         )
     if len(points) == 0:  # as for LAS to LAS: an empty cloud gives an empty cloud
         io.write(args.output, points, np.zeros((0, 3), np.float32), attributes)

@@ -19,7 +19,7 @@ from ..errors import InputError, PointCloudFileError
 from . import colours
 from ._common import NORMALS, READ_ERRORS, VIEWPOINT, Attributes
 from .atomic import atomic_output, check_destination
-from .formats import FORMATS, Format, format_for
+from .formats import FORMATS, Format, format_for, normal_outputs
 from .las import SOURCE as LAS_SOURCE
 from .las import LasSource
 
@@ -98,7 +98,7 @@ def check_output(path: str | os.PathLike[str], normals: bool = True) -> Format:
     if normals and not fmt.stores_normals:
         raise PointCloudFileError(
             f"{path}: {fmt.name} files ({', '.join(fmt.suffixes)}) cannot store normals; write "
-            ".ply, .las/.laz, .pcd, .e57, .xyz or .npy"
+            f"{normal_outputs()}"
         )
     if fmt.check_writer is not None:
         fmt.check_writer(path)
@@ -148,8 +148,7 @@ def write(
             raise InputError(f"normals must have shape {points.shape}, got {normals.shape}")
     if normals is not None and not fmt.stores_normals:
         raise PointCloudFileError(
-            f"{path}: {fmt.name} files cannot store normals; write .ply, .las/.laz, .pcd, "
-            ".e57, .xyz or .npy"
+            f"{path}: {fmt.name} files cannot store normals; write {normal_outputs()}"
         )
     attributes = dict(attributes or {})
     if NORMALS in attributes and np.shape(attributes[NORMALS]) != points.shape:

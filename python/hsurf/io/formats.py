@@ -46,6 +46,14 @@ FORMATS = (
 _BY_SUFFIX = {suffix: fmt for fmt in FORMATS for suffix in fmt.suffixes}
 
 
+def normal_outputs(non_finite: bool = False) -> str:
+    """The output extensions that store normals (with `non_finite`, only those that also
+    store NaN or infinite coordinates), as a phrase: ``".xyz, .txt, ... or .npy"``."""
+    names = [suffix for fmt in FORMATS if fmt.writer is not None and fmt.stores_normals
+             and not (non_finite and fmt.finite_only) for suffix in fmt.suffixes]
+    return f"{', '.join(names[:-1])} or {names[-1]}"
+
+
 def suffix_of(path: Path) -> str:
     """The lower-case extension that selects the format (``.las``, ``.ply``, ...)."""
     return path.suffix.lower()

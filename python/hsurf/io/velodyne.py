@@ -60,10 +60,10 @@ def write_bin(
 ) -> None:
     """x, y, z and the extra columns described in the module docstring, as float32 rows."""
     if normals is not None:
+        from .formats import normal_outputs  # the registry imports this module
+
         raise PointCloudFileError(
-            f"{path}: a .bin scan cannot store normals; write .ply, .pcd, .las/.laz, .e57, .xyz "
-            "or .npy"
-        )
+            f"{path}: a .bin scan cannot store normals; write {normal_outputs()}")
     n = len(points)
     numbered = sorted(
         (int(k.split("_")[1]), k) for k in attributes
