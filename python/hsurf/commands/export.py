@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("-o", "--output", type=Path, required=True)
     parser.add_argument("--data", type=Path, default=None,
-                        help="real data for the parity check (default: a generated shape)")
+                        help="folder with pcpnet_format/ or meshes/ whose first shape (151A_"
+                        "100k_0005 or bunny100k if there) the parity check uses (default: a "
+                        "generated shape)")
     parser.add_argument("--name", default=None, help="hsurf.model_name to record")
     from ..training.config import WEIGHT_CHOICES
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._argtypes import positive_float, positive_int
+from ._argtypes import int_at_least, positive_float, positive_int
 
 NAME = "train"
 HELP = "train (or resume) a model; needs hsurf[train]"
@@ -20,6 +20,23 @@ def _decay(text: str) -> float:
     if not 0.0 <= value < 1.0:
         raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
     return value
+
+
+#: The largest seed PyTorch accepts (an unsigned 64-bit integer).
+MAX_SEED = 2**64 - 1
+
+
+def _seed(text: str) -> int:
+    """A --seed value: an integer from 0 to :data:`MAX_SEED`."""
+    value = int_at_least(text, 0, "an integer from 0 to 2**64 - 1")
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to 2**64 - 1, got {text!r}")
+    return value
+
+
+def _batch_size(text: str) -> int:
+    """A --batch-size value: an integer >= 2 (BatchNorm needs two patches a step)."""
+    return int_at_least(text, 2, "an integer >= 2 (BatchNorm needs two patches a step)")
 
 
 def _non_negative(text: str) -> float:
@@ -48,17 +65,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-dir", type=Path, required=True,
                         help="folder for checkpoints and log.jsonl; resumes if it has one")
     parser.add_argument("--data", type=Path, default=None,
-                        help="folder with pcpnet_format/ and meshes/ (e.g. ../shared/data)")
+                        help="folder with pcpnet_format/ and/or meshes/ (e.g. ../shared/data): "
+                        "a new run trains on every shape there but the validation shape "
+                        "151A_100k_0 and its variants")
     parser.add_argument("--patch-size", type=positive_int, default=None,
-                        help="patch size of a new run (default 700); a resumed run keeps its "
-                        "own (--model-config changes it)")
+                        help="patch size of a new run (default 700); resuming a run with another "
+                        "is refused (--model-config '{\"patch_size\": N}' changes it)")
     parser.add_argument("--model-config", default=None,
                         help="JSON object of ModelConfig fields overriding the defaults, or "
                         "when resuming the checkpoint's (e.g. '{\"patch_size\": 512}': the "
                         "weights fit any patch size; the run records a new stage)")
-    parser.add_argument("--batch-size", type=positive_int, default=None,
-                        help="patches per step of a new run (default 32); a resumed run keeps "
-                        "its own")
+    parser.add_argument("--batch-size", type=_batch_size, default=None,
+                        help="patches per step of a new run (default 32, at least 2); resuming a "
+                        "run with another is refused")
     parser.add_argument("--total-patches", type=positive_int, default=None)
     parser.add_argument("--decay-every-patches", type=positive_int, default=None)
     parser.add_argument("--val-every-patches", type=positive_int, default=None)
@@ -85,8 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="bfloat16 autocast for the forward pass (loss, BatchNorm statistics "
                         "and weights stay float32); default: off for a new run, the run's "
                         "setting when resuming")
-    parser.add_argument("--seed", type=int, default=None,
-                        help="random seed of a new run (default 0); a resumed run keeps its own")
+    parser.add_argument("--seed", type=_seed, default=None,
+                        help="random seed of a new run (default 0); resuming a run with another "
+                        "is refused; with --from-checkpoint it restarts the random streams "
+                        "(without it, those of checkpoint.pt go on)")
     parser.add_argument("--from-checkpoint", type=Path, default=None,
                         help="start from this checkpoint (weights.pt or checkpoint.pt)")
     parser.add_argument("--retain-freed-memory", action=argparse.BooleanOptionalAction,

@@ -23,7 +23,8 @@ DEFAULT_BATCH_SIZE = 32
 
 class _StopOnSignal:
     """SIGINT / SIGTERM handler: the first signal lets the training step in progress finish
-    (the run then saves its checkpoints and exits as interrupted), a second stops at once."""
+    (the run then saves its checkpoints and exits as interrupted), a second stops at once
+    without saving (the last checkpoint saved stays)."""
 
     def __init__(self) -> None:
         self.trainer: Trainer | None = None
@@ -32,6 +33,8 @@ class _StopOnSignal:
     def __call__(self, signum: int, frame: object) -> None:
         self.signals += 1
         if self.trainer is None or self.signals > 1:
+            if self.trainer is not None:
+                self.trainer.skip_saving_on_exit()
             raise KeyboardInterrupt(f"signal {signum}")
         self.trainer.request_stop()
         print("stopping after this training step (a second Ctrl-C stops at once, without "
@@ -81,8 +84,13 @@ def _check_device(name: str) -> None:
         device = torch.device(name)
     except (RuntimeError, ValueError) as exc:
         raise InputError(f"--device {name!r}: {exc}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise InputError(f"--device {name!r}: training runs on cpu or cuda (cuda:N)")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise InputError(f"--device {name!r}: this PyTorch build or machine has no CUDA device")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise InputError(f"--device {name!r}: this machine has {torch.cuda.device_count()} CUDA "
+                         "device(s), numbered from 0")
 
 
 def _check_data(data: Path | None) -> None:
@@ -93,6 +101,17 @@ def _check_data(data: Path | None) -> None:
     if not ((data / "pcpnet_format").is_dir() or (data / "meshes").is_dir()):
         raise InputError(f"--data {data}: it holds neither pcpnet_format/ nor meshes/ (give the "
                          "folder that holds them, e.g. ../shared/data)")
+
+
+def _describe_data(data_dir: str | None, description: dict) -> str:
+    """One line on the real shapes a run trains and validates on (`description`: the
+    training stream's)."""
+    if not data_dir:
+        return "data: synthetic shapes only (no --data)"
+    real = ", ".join(description["real_shapes"])
+    held = ", ".join(description["validation_shapes"]) or "none (synthetic shapes only)"
+    return (f"data: synthetic shapes and, from {data_dir}, {real}; "
+            f"real validation shapes: {held}")
 
 
 def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
@@ -140,6 +159,10 @@ def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
         model_config = _model_config(model_fields, "--model-config")
         train_config = TrainConfig.from_dict(train_fields)
         data_config = DataConfig.from_dict(state["data_config"])
+        recorded = Path(data_config.data_dir) if data_config.data_dir else None
+        if args.data is None and recorded is not None and not recorded.is_dir():
+            raise InputError(f"{recorded}: the run's data folder (recorded in {source}) is not "
+                             "there any more; give --data with its new place")
         overrides = {k: v for k, v in {
             "total_patches": args.total_patches,
             "decay_every_patches": args.decay_every_patches,
@@ -178,9 +201,11 @@ def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
     if warning:
         print(warning, file=sys.stderr)
     if source is not None:
-        trainer.load(source)
+        # A new run from checkpoint.pt given --seed starts its random streams from that seed.
+        trainer.load(source, restore_rng=not (args.from_checkpoint and args.seed is not None))
         print(f"resumed from {source} at step {trainer.step} "
               f"({trainer.patches_seen:,} patches seen)")
+    print(_describe_data(data_config.data_dir, trainer.prepare_data()), flush=True)
     metrics = trainer.train(max_minutes=args.max_minutes, progress=not args.quiet)
     print(f"stopped at step {trainer.step} ({trainer.patches_seen:,} patches); "
           f"checkpoints in {run_dir}")

@@ -5,6 +5,10 @@ each with a random PCPNet-style corruption) is kept in memory with their KD-tree
 query points from several pool members at once, and pool members are replaced as training
 goes. Patches come from :meth:`hsurf.Cloud.patches`, so the frames are exactly those of
 inference; ground-truth normals are rotated into the patch frame (``n_local = n_world @ R``).
+
+Real shapes come from ``data_dir``: by default every PCPNet shape in ``pcpnet_format/`` but the
+validation shape(s) and their variants, and every mesh file in ``meshes/``. All of them are
+read before training starts; a broken one is an InputError naming its file.
 """
 
 from __future__ import annotations
@@ -16,9 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from ..cloud import Cloud
+from ..errors import InputError, MissingDependencyError
 from .data.corruption import corrupt_sample
 from .data.mesh_sampling import sample_mesh_file
-from .data.pcpnet import read_shape
+from .data.pcpnet import PcpnetFormatError, read_shape
 from .data.shapes import random_shape
 from .data.surface_sample import SurfaceSample
 
@@ -38,8 +43,10 @@ class DataConfig:
     """What the training stream and the validation split are made of."""
 
     data_dir: str | None = None  #: folder with pcpnet_format/ and meshes/ (../shared/data)
-    train_pcpnet: tuple[str, ...] = ("bunny100k", "cube100k")
-    train_meshes: tuple[str, ...] = ("stanford-bunny.obj",)
+    #: PCPNet shapes to train on; None: all in pcpnet_format/ but the validation ones
+    train_pcpnet: tuple[str, ...] | None = None
+    #: mesh files to train on; None: all in meshes/ (see MESH_SUFFIXES)
+    train_meshes: tuple[str, ...] | None = None
     val_pcpnet: tuple[str, ...] = ("151A_100k_0",)  #: held out: never used for training
     points_per_shape: int = 100_000
     real_fraction: float = 0.25  #: share of pool members made from real shapes
@@ -87,23 +94,122 @@ def patch_batch(
     return patches, local.astype(np.float32), near.astype(np.float32)
 
 
-def _load_real(config: DataConfig, names: tuple[str, ...], meshes: tuple[str, ...],
-               rng: np.random.Generator) -> list[tuple[str, SurfaceSample]]:
-    out: list[tuple[str, SurfaceSample]] = []
+#: Suffixes of the mesh files read from ``meshes/`` (any format trimesh reads by them).
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off")
+#: A real shape needs this many times the patch size in points: the density variants keep
+#: about half of a cloud, and every variant must still fill a patch.
+POINTS_PER_PATCH_POINT = 4
+
+
+def is_held_out(name: str, config: DataConfig) -> bool:
+    """Whether PCPNet shape `name` belongs to the validation split: a `val_pcpnet` name or a
+    variant of one (a name that begins with it, e.g. ``151A_100k_0005``)."""
+    return any(name.startswith(held) for held in config.val_pcpnet)
+
+
+def pcpnet_shape_names(folder: Path) -> list[str]:
+    """The sorted names of the shapes in a ``pcpnet_format/`` folder (stems of its ``.xyz`` and
+    ``.normals`` entries; a shape that lacks one of them is refused when it is read)."""
+    if not folder.is_dir():
+        return []
+    return sorted({entry.stem for entry in folder.iterdir()
+                   if entry.suffix in (".xyz", ".normals") and not entry.name.startswith(".")})
+
+
+def mesh_file_names(folder: Path) -> list[str]:
+    """The sorted names of the mesh files (:data:`MESH_SUFFIXES`) in a ``meshes/`` folder."""
+    if not folder.is_dir():
+        return []
+    return sorted(entry.name for entry in folder.iterdir()
+                  if entry.suffix.lower() in MESH_SUFFIXES and not entry.name.startswith("."))
+
+
+def training_shape_names(config: DataConfig) -> tuple[list[str], list[str]]:
+    """(PCPNet shape names, mesh file names) the training stream reads from `data_dir`.
+
+    `train_pcpnet` / `train_meshes` of None stand for every shape in ``pcpnet_format/`` but
+    the held-out ones (:func:`is_held_out`) and every mesh file in ``meshes/``. Raises
+    InputError for a named training shape that is held out, or a `data_dir` without any.
+    """
     if not config.data_dir:
-        return out
+        return [], []
     root = Path(config.data_dir)
-    for name in names:
-        if (root / "pcpnet_format" / f"{name}.xyz").is_file():
-            shape = read_shape(root / "pcpnet_format", name)
-            out.append((name, SurfaceSample(shape.points, shape.normals, "pcpnet")))
+    if config.train_pcpnet is None:
+        pcpnet = [name for name in pcpnet_shape_names(root / "pcpnet_format")
+                  if not is_held_out(name, config)]
+    else:
+        pcpnet = list(config.train_pcpnet)
+        leaked = [name for name in pcpnet if is_held_out(name, config)]
+        if leaked:
+            raise InputError(f"{root / 'pcpnet_format'}: {', '.join(leaked)} is held out for "
+                             "validation and cannot also be a training shape")
+    meshes = (mesh_file_names(root / "meshes") if config.train_meshes is None
+              else list(config.train_meshes))
+    if not pcpnet and not meshes:
+        held = ", ".join(config.val_pcpnet) or "none"
+        raise InputError(f"{root} holds no training shape: pcpnet_format/ needs <name>.xyz with "
+                         f"<name>.normals (besides the validation shape(s): {held}), meshes/ "
+                         f"a {'/'.join(MESH_SUFFIXES)} file")
+    return pcpnet, meshes
+
+
+def validation_shape_names(config: DataConfig) -> list[str]:
+    """The `val_pcpnet` shapes present in ``data_dir/pcpnet_format`` (a shape with neither file
+    there is left out: the validation split is then synthetic shapes only)."""
+    if not config.data_dir:
+        return []
+    folder = Path(config.data_dir) / "pcpnet_format"
+    return [name for name in config.val_pcpnet
+            if (folder / f"{name}.xyz").exists() or (folder / f"{name}.normals").exists()]
+
+
+def _unit_normals(normals: np.ndarray) -> np.ndarray:
+    return (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+
+
+def read_pcpnet_sample(folder: Path, name: str, min_points: int = 0,
+                       purpose: str = "a training shape") -> SurfaceSample:
+    """PCPNet shape `name` of `folder` with unit normals; InputError naming the file for a
+    missing, malformed or non-finite file, a zero normal or fewer than `min_points` points
+    (the message says `purpose` needs them)."""
+    try:
+        shape = read_shape(folder, name)
+    except (OSError, PcpnetFormatError) as exc:
+        raise InputError(str(exc)) from None
+    if len(shape) < min_points:
+        raise InputError(f"{folder / name}.xyz: {len(shape)} points; {purpose} needs at least "
+                         f"{min_points}")
+    return SurfaceSample(shape.points, _unit_normals(shape.normals), "pcpnet")
+
+
+def sample_mesh_sample(path: Path, rng: np.random.Generator, points: int) -> SurfaceSample:
+    """`points` samples of the mesh file `path`; an error naming the file for a missing or
+    unreadable mesh, one without a usable triangle, or a missing trimesh."""
+    try:
+        return sample_mesh_file(rng, path, points)
+    except MissingDependencyError as exc:
+        raise MissingDependencyError(f"{path}: {exc}") from None
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a mesh file") from None
+    except Exception as exc:  # trimesh's parsers raise many kinds on a broken file
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        text = text.removeprefix(f"{path}: ")
+        raise InputError(f"{path}: not a usable mesh ({text})") from None
+
+
+def _load_real(config: DataConfig, names: list[str], meshes: list[str],
+               rng: np.random.Generator, min_points: int) -> list[tuple[str, SurfaceSample]]:
+    if not config.data_dir:
+        return []
+    root = Path(config.data_dir)
+    purpose = f"a training shape ({POINTS_PER_PATCH_POINT} x the patch size)"
+    out = [(name, read_pcpnet_sample(root / "pcpnet_format", name, min_points, purpose))
+           for name in names]
     for mesh in meshes:
-        path = root / "meshes" / mesh
-        if path.is_file():
-            try:
-                out.append((mesh, sample_mesh_file(rng, path, config.points_per_shape)))
-            except ImportError:  # trimesh not installed: skip meshes
-                pass
+        out.append((mesh, sample_mesh_sample(root / "meshes" / mesh, rng,
+                                             max(config.points_per_shape, min_points))))
     return out
 
 
@@ -117,13 +223,16 @@ class TrainingStream:
         self.point_normals = point_normals
         self.rng = rng
         self.threads = threads
-        self.real = _load_real(config, config.train_pcpnet, config.train_meshes, rng)
+        pcpnet, meshes = training_shape_names(config)
+        self.real = _load_real(config, pcpnet, meshes, rng,
+                               POINTS_PER_PATCH_POINT * patch_size)
         self.pool: list[PoolMember] = [self._new_member() for _ in range(config.pool_size)]
         self.steps = 0
 
     def describe(self) -> dict:
         return {
             "real_shapes": [name for name, _ in self.real],
+            "validation_shapes": validation_shape_names(self.config),
             "synthetic": "hsurf.training.data.shapes.random_shape (all kinds)",
             "corruption": {"noise_levels": list(self.config.noise_levels),
                            "density_weights": list(self.config.density_weights)},
@@ -185,13 +294,23 @@ class ValidationCloud:
     queries: np.ndarray  #: (Q,) int64 query indices
 
 
-def validation_clouds(config: DataConfig) -> list[ValidationCloud]:
-    """The held-out split: seeded synthetic shapes and `val_pcpnet`, under every variant.
+def check_validation_shapes(config: DataConfig, patch_size: int) -> None:
+    """Reads the real shapes of the validation split, so that a broken one is refused (an
+    InputError naming its file) before training, not at the first validation."""
+    _load_real(config, validation_shape_names(config), [], np.random.default_rng(0),
+               POINTS_PER_PATCH_POINT * patch_size)
+
+
+def validation_clouds(config: DataConfig, patch_size: int = 0) -> list[ValidationCloud]:
+    """The held-out split: seeded synthetic shapes and the `val_pcpnet` shapes present (see
+    :func:`validation_shape_names`), under every variant. With `patch_size`, a real shape of
+    fewer than :data:`POINTS_PER_PATCH_POINT` x `patch_size` points is refused.
 
     Deterministic for a given config (its `val_seed`); training never draws from it.
     """
     rng = np.random.default_rng(config.val_seed)
-    bases = _load_real(config, config.val_pcpnet, (), rng)
+    bases = _load_real(config, validation_shape_names(config), [], rng,
+                       POINTS_PER_PATCH_POINT * patch_size)
     for _ in range(config.val_synthetic_shapes):
         sample = random_shape(rng, config.points_per_shape)
         bases.append((f"synthetic:{sample.kind}", sample))
@@ -228,7 +347,7 @@ def build_validation_set(config: DataConfig, patch_size: int,
     """
     variants: dict[str, tuple[list, list, list]] = {name: ([], [], []) for name in VARIANTS}
     shapes: list[str] = []
-    for item in validation_clouds(config):
+    for item in validation_clouds(config, patch_size):
         if item.shape not in shapes:
             shapes.append(item.shape)
         member = PoolMember(item.variant, Cloud(item.points), item.normals)

@@ -52,22 +52,49 @@ class _ContractWrapper(torch.nn.Module):
         return self.model(patches)
 
 
+#: Real shapes the parity check prefers, in order, when --data holds them.
+PARITY_SHAPES = ("151A_100k_0005", "bunny100k")
+
+
+def _parity_points(data_dir: Path, rng: np.random.Generator,
+                   least: int) -> tuple[np.ndarray, str]:
+    """Points of a real shape of `data_dir` (a preferred PCPNet shape, else its first PCPNet
+    shape, else a sample of its first mesh); InputError naming the folder or the file."""
+    from .dataset import (
+        mesh_file_names,
+        pcpnet_shape_names,
+        read_pcpnet_sample,
+        sample_mesh_sample,
+    )
+
+    if not data_dir.is_dir():
+        raise InputError(f"--data {data_dir}: no such folder")
+    folder = data_dir / "pcpnet_format"
+    names = pcpnet_shape_names(folder)
+    preferred = [name for name in PARITY_SHAPES if name in names]
+    if preferred or names:
+        name = (preferred or names)[0]
+        sample = read_pcpnet_sample(folder, name, least, "the parity check")
+        return sample.points, f"pcpnet {name}"
+    meshes = mesh_file_names(data_dir / "meshes")
+    if meshes:
+        sample = sample_mesh_sample(data_dir / "meshes" / meshes[0], rng, max(20000, least))
+        return sample.points, f"mesh {meshes[0]}"
+    raise InputError(f"--data {data_dir}: no shape in pcpnet_format/ (<name>.xyz with "
+                     "<name>.normals) nor a mesh file in meshes/")
+
+
 def parity_patches(patch_size: int, data_dir: str | os.PathLike[str] | None, count: int = 64,
                    seed: int = 0) -> tuple[np.ndarray, str]:
-    """(count, P, 3) float32 patches from a real shape when available, else a generated one."""
+    """(count, P, 3) float32 patches from a real shape of `data_dir`, else (no `data_dir`) a
+    generated one. InputError for a `data_dir` without a usable shape (see
+    :func:`_parity_points`) or one of fewer than max(`count`, `patch_size`) points."""
     from ..cloud import Cloud
 
     rng = np.random.default_rng(seed)
-    source = None
     if data_dir:
-        folder = Path(data_dir) / "pcpnet_format"
-        for name in ("151A_100k_0005", "bunny100k"):
-            if (folder / f"{name}.xyz").is_file():
-                from .data.pcpnet import read_shape
-
-                points, source = read_shape(folder, name).points, f"pcpnet {name}"
-                break
-    if source is None:
+        points, source = _parity_points(Path(data_dir), rng, max(count, patch_size))
+    else:
         from .data.shapes import random_shape
 
         points, source = random_shape(rng, 20000).points, "generated shape"

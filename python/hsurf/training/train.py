@@ -26,6 +26,7 @@ checkpoints hold it as ``model_average``; validation scores it too (``average:``
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import os
@@ -40,9 +41,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import HsurfError, InputError, PointCloudFileError
+from ..io.atomic import atomic_output
 from .config import WEIGHT_CHOICES, ModelConfig
-from .dataset import DataConfig, TrainingStream, ValidationSet, build_validation_set
+from .dataset import (
+    DataConfig,
+    TrainingStream,
+    ValidationSet,
+    build_validation_set,
+    check_validation_shapes,
+)
 from .loss import hsurf_loss
 from .model import HSurfNet
 
@@ -66,6 +74,9 @@ class TrainConfig:
     ema_decay: float = 0.0  #: per-step decay of the weight average (0: none; see above)
 
     def __post_init__(self) -> None:
+        if self.batch_size < 2:
+            raise ValueError(f"batch_size must be at least 2 (BatchNorm needs two patches a "
+                             f"step), got {self.batch_size!r}")
         if not (self.point_loss_weight >= 0.0 and math.isfinite(self.point_loss_weight)):
             raise ValueError(f"point_loss_weight must be a finite number >= 0, "
                              f"got {self.point_loss_weight!r}")
@@ -136,6 +147,24 @@ def hardware_description(device: torch.device) -> str:
     if device.type == "cuda":
         return f"{torch.cuda.get_device_name(device)} (CUDA)"
     return f"{cpu_model_name()}, {torch.get_num_threads()} threads"
+
+
+class TrainingError(HsurfError, RuntimeError):
+    """Training cannot go on (the loss diverged, a checkpoint cannot be saved); the
+    checkpoints saved before are kept."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of `exc`'s message, or its class name when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _key_summary(keys: list[str], shown: int = 3) -> str:
+    """`keys` as "N (a, b, c, ...)", or "none"."""
+    if not keys:
+        return "none"
+    return f"{len(keys)} ({', '.join(keys[:shown])}{', ...' if len(keys) > shown else ''})"
 
 
 class ValidationStoppedError(Exception):
@@ -213,8 +242,7 @@ class Trainer:
 
     def __init__(self, run_dir: Path, model_config: ModelConfig, train_config: TrainConfig,
                  data_config: DataConfig, device: str = "cpu") -> None:
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.run_dir = Path(run_dir)  # made when training writes its first file
         self.model_config = model_config
         self.train_config = train_config
         self.data_config = data_config
@@ -237,6 +265,8 @@ class Trainer:
         self.stages: list[dict] = [self._stage()]
         self.resumed_from: str | None = None
         self._stop_requested = False
+        self._save_on_exit = True
+        self._saved_step: int | None = None  #: the step of the last checkpoint written
         #: the weight average (state_dict keys, float32) and the step at which it began
         self.average: dict[str, torch.Tensor] | None = None
         self.average_since_step: int | None = None
@@ -276,15 +306,44 @@ class Trainer:
                             "torch": torch.get_rng_state()}
         return state
 
-    def save(self) -> None:
-        for weights_only, name in ((False, "checkpoint.pt"), (True, "weights.pt")):
-            tmp = self.run_dir / f".{name}.tmp"
-            torch.save(self.state(weights_only), tmp)
-            os.replace(tmp, self.run_dir / name)
+    def finite_weights(self) -> bool:
+        """Whether every weight (and the weight average's) is finite."""
+        tensors = list(self.model.state_dict().values()) + list((self.average or {}).values())
+        return all(bool(torch.isfinite(t).all()) for t in tensors if t.is_floating_point())
 
-    def load(self, path: Path) -> None:
+    def save(self) -> None:
+        """Writes checkpoint.pt and weights.pt, each replacing its predecessor only once it is
+        complete. TrainingError (the predecessors kept) for non-finite weights or a failed
+        write (a full disk, ...)."""
+        if not self.finite_weights():
+            raise TrainingError(f"the weights are not finite at step {self.step}: not saved, "
+                                f"{self._kept()}")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        for weights_only, name in ((False, "checkpoint.pt"), (True, "weights.pt")):
+            buffer = io.BytesIO()  # so that a full disk is an OSError with its reason
+            torch.save(self.state(weights_only), buffer)
+            try:
+                with atomic_output(self.run_dir / name) as tmp:
+                    tmp.write_bytes(buffer.getbuffer())
+            except PointCloudFileError as exc:
+                raise TrainingError(f"saving the checkpoint failed: {exc} (the previous "
+                                    f"{name}, if any, is kept)") from None
+        self._saved_step = self.step
+
+    def _kept(self) -> str:
+        """What stays of the run when it leaves without saving."""
+        if (self.run_dir / "checkpoint.pt").is_file():
+            return f"the last checkpoint in {self.run_dir} is kept"
+        return f"{self.run_dir} holds no checkpoint yet"
+
+    def skip_saving_on_exit(self) -> None:
+        """Makes :meth:`train` leave without saving (a second Ctrl-C: stop at once)."""
+        self._save_on_exit = False
+
+    def load(self, path: Path, restore_rng: bool = True) -> None:
         """Resumes from a checkpoint; a model with a point head may start from one without
-        (the head's parameters then keep their initial values)."""
+        (the head's parameters then keep their initial values). With `restore_rng` False the
+        random streams stay those of this trainer's seed (a new run given its own seed)."""
         state = load_checkpoint(path)
         weights = {k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()}
         shapes = self.model.state_dict()
@@ -293,10 +352,14 @@ class Trainer:
         if wrong:
             raise InputError(f"{path}: its weights do not fit this model configuration: "
                              + ", ".join(wrong[:3]) + (" ..." if len(wrong) > 3 else ""))
+        if not all(bool(torch.isfinite(v).all()) for v in weights.values()
+                   if v.is_floating_point()):
+            raise InputError(f"{path}: its weights are not all finite (a diverged run?)")
         missing, unexpected = self.model.load_state_dict(weights, strict=False)
         if unexpected or any(not k.startswith("point_") for k in missing):
-            raise InputError(f"{path} does not match the model: missing {missing}, "
-                             f"unexpected {unexpected}")
+            raise InputError(f"{path} does not match the model: missing weights "
+                             f"{_key_summary(missing)}, unexpected weights "
+                             f"{_key_summary(unexpected)}")
         if missing:  # a new head: the optimizer state of the old parameter list does not fit
             state = {k: v for k, v in state.items() if k != "optimizer"}
         self.step = int(state["step"])
@@ -324,7 +387,7 @@ class Trainer:
             self.average_since_step = int(state["average"]["since_step"])
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
-        if "rng" in state:
+        if "rng" in state and restore_rng:
             self.rng.bit_generator.state = state["rng"]["numpy"]
             torch.set_rng_state(state["rng"]["torch"])
         self.resumed_from = str(path)
@@ -355,6 +418,7 @@ class Trainer:
                 self.average[key].copy_(value)
 
     def log(self, record: dict) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / "log.jsonl", "a") as handle:
             handle.write(json.dumps(record) + "\n")
 
@@ -397,16 +461,26 @@ class Trainer:
     def stop_requested(self) -> bool:
         return self._stop_requested
 
+    def prepare_data(self) -> dict:
+        """Reads the training shapes and checks the validation split's real shapes (an error
+        naming the file for a broken one); returns the stream's :meth:`describe`."""
+        if self._stream is None:
+            check_validation_shapes(self.data_config, self.model_config.patch_size)
+            self._stream = TrainingStream(
+                self.data_config, self.model_config.patch_size, self.rng,
+                threads=self.train_config.threads,
+                point_normals=self.model_config.num_out if self.model_config.point_head else 0)
+        return self._stream.describe()
+
     def train(self, max_minutes: float | None = None, progress: bool = True) -> dict:
         """Trains until `total_patches`, `max_minutes` or :meth:`request_stop`; returns the last
-        validation metrics. Saves the checkpoints on the way out, unless an exception came in
-        the middle of an optimisation step (the parameters would be half updated): the last
-        checkpoint saved is kept then."""
+        validation metrics. All data is read first (:meth:`prepare_data`). Saves the
+        checkpoints on the way out, except after :meth:`skip_saving_on_exit`, a diverged loss
+        (TrainingError), an exception in the middle of an optimisation step (the parameters
+        would be half updated) or another exception before any step since the last save: the
+        last checkpoint saved is kept then."""
         cfg = self.train_config
-        if self._stream is None:
-            self._stream = TrainingStream(
-                self.data_config, self.model_config.patch_size, self.rng, threads=cfg.threads,
-                point_normals=self.model_config.num_out if self.model_config.point_head else 0)
+        data = self.prepare_data()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -424,8 +498,12 @@ class Trainer:
         hardware = hardware_description(self.device)
         self.log({"kind": "session", "step": self.step, "patches_seen": self.patches_seen,
                   "hardware": hardware, "bf16": cfg.bf16, "resumed_from": self.resumed_from,
-                  "wall_seconds": round(self.wall_seconds, 1)})
+                  "wall_seconds": round(self.wall_seconds, 1),
+                  "real_shapes": data["real_shapes"],
+                  "validation_shapes": data["validation_shapes"]})
         updating = False
+        first_step = self.step
+        failure: BaseException | None = None
         try:
             while self.patches_seen < cfg.total_patches and not self._stop_requested:
                 if deadline is not None and time.monotonic() >= deadline:
@@ -444,7 +522,9 @@ class Trainer:
                 loss, parts = training_loss(outputs, x, n, point_normals, cfg.point_loss_weight)
                 loss_value = float(loss.detach())
                 if not math.isfinite(loss_value):
-                    raise FloatingPointError(f"loss became {loss_value} at step {self.step}")
+                    raise TrainingError(
+                        f"the loss became {loss_value} at step {self.step + 1}: training "
+                        f"diverged; not saved, {self._kept()}")
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 updating = True  # from here to the patch count, the state is in between
@@ -481,13 +561,20 @@ class Trainer:
                 if time.monotonic() - last_save > 60 * cfg.checkpoint_every_minutes:
                     self.save()
                     last_save = time.monotonic()
+        except BaseException as exc:
+            failure = exc
+            raise
         finally:
             if bar is not None:
                 bar.close()
             if updating:
-                print(f"interrupted inside optimisation step {self.step}: not saved, the last "
-                      f"checkpoint in {self.run_dir} is kept", file=sys.stderr)
-            else:
+                print(f"interrupted inside optimisation step {self.step}: not saved, "
+                      f"{self._kept()}", file=sys.stderr)
+            elif not self._save_on_exit:
+                print(f"stopped at once at step {self.step}: not saved, {self._kept()}",
+                      file=sys.stderr)
+            elif failure is None or not (isinstance(failure, TrainingError)
+                                         or self.step in (first_step, self._saved_step)):
                 self.save()
         return metrics
 
@@ -521,14 +608,27 @@ def last_validation_at(state: dict, patch_size: int) -> dict | None:
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict:
-    """Loads a checkpoint dict and checks its format (InputError if it is not one)."""
+    """Loads a checkpoint dict and checks its format (InputError if it is not one).
+
+    Only tensors and plain data are unpickled (``weights_only``): a file that holds other
+    Python objects, which could run code as they load, is refused.
+    """
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except (OSError, EOFError, RuntimeError, ValueError, pickle.UnpicklingError) as exc:
+    except pickle.UnpicklingError as exc:
+        first = first_line(exc)
+        if "weights only load failed" in first.lower():
+            raise InputError(f"{path} holds Python objects other than tensors and plain data, "
+                             "which could run code as they load: not an hsurf training "
+                             "checkpoint, not loaded") from None
         raise InputError(f"{path} is not an hsurf training checkpoint (torch.load: "
-                         f"{type(exc).__name__}: {exc})") from exc
+                         f"{first})") from None
+    except (OSError, EOFError, RuntimeError, ValueError) as exc:
+        first = first_line(exc)
+        raise InputError(f"{path} is not an hsurf training checkpoint (torch.load: "
+                         f"{type(exc).__name__}: {first})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"{path} is not an hsurf training checkpoint ({CHECKPOINT_FORMAT})")
     return state
@@ -558,7 +658,7 @@ def model_from_checkpoint(path: str | os.PathLike[str],
     except KeyError as exc:
         raise InputError(f"{path}: a damaged hsurf checkpoint: it has no {exc}") from None
     except (RuntimeError, TypeError, ValueError, AttributeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first_line(exc)
         raise InputError(f"{path}: a damaged hsurf checkpoint: its {key!r} weights do not fit "
                          f"its model configuration ({first})") from None
     model.eval()

@@ -74,6 +74,8 @@ class Shape:
 
 
 def _require_file(path: Path) -> None:
+    if path.is_dir():  # FileNotFoundError still: no such file, as callers expect
+        raise FileNotFoundError(f"{path}: is a folder, not a PCPNet file")
     if not path.is_file():
         raise FileNotFoundError(f"PCPNet file not found: {path}")
 
@@ -196,13 +198,14 @@ def read_list(path: str | Path) -> list[str]:
 def read_shape(folder: str | Path, name: str, finite_normals: bool = True) -> Shape:
     """Read shape ``name`` from ``folder``: points, normals and, if present, query indices.
 
-    With `finite_normals` False, non-finite normals are kept (an evaluation leaves their
-    points out, as it does zero normals); training needs them all finite.
+    With `finite_normals` False, non-finite and zero normals are kept (an evaluation leaves
+    their points out); by default every normal must be finite and of non-zero length, as
+    training needs.
 
     Raises:
-        FileNotFoundError: if ``<name>.xyz`` or ``<name>.normals`` is missing.
-        PcpnetFormatError: for malformed content, when the two files differ in row count, or
-            a ``<name>.pidx`` that is not a file.
+        FileNotFoundError: if ``<name>.xyz`` or ``<name>.normals`` is missing or a folder.
+        PcpnetFormatError: for malformed content, when the two files differ in row count, a
+            zero normal (with `finite_normals`), or a ``<name>.pidx`` that is not a file.
     """
     folder = Path(folder)
     points_path = folder / f"{name}{POINTS_SUFFIX}"
@@ -215,6 +218,12 @@ def read_shape(folder: str | Path, name: str, finite_normals: bool = True) -> Sh
             None,
             f"has {normals.shape[0]} rows but {points_path.name} has {points.shape[0]}",
         )
+    if finite_normals:
+        zero = ~np.any(normals != 0.0, axis=1)
+        if zero.any():
+            row = int(np.flatnonzero(zero)[0])
+            raise PcpnetFormatError(normals_path, _line_of_row(normals_path, row),
+                                    f"zero-length normal ({int(zero.sum())} in the file)")
     indices_path = folder / f"{name}{QUERY_INDICES_SUFFIX}"
     if indices_path.exists() and not indices_path.is_file():
         raise PcpnetFormatError(indices_path, None, "is not a file")
