@@ -106,8 +106,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "setting when resuming")
     parser.add_argument("--seed", type=_seed, default=None,
                         help="random seed of a new run (default 0); resuming a run with another "
-                        "is refused; with --from-checkpoint it restarts the random streams "
-                        "(without it, those of checkpoint.pt go on)")
+                        "is refused; a run started --from-checkpoint draws from this seed if "
+                        "given, else goes on with the checkpoint's random streams")
     parser.add_argument("--from-checkpoint", type=Path, default=None,
                         help="start from this checkpoint (weights.pt or checkpoint.pt)")
     parser.add_argument("--retain-freed-memory", action=argparse.BooleanOptionalAction,
