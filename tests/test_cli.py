@@ -654,6 +654,19 @@ def test_a_reader_that_closes_the_pipe_ends_the_run_quietly():
     assert process.wait(timeout=120) == 141 and err == "", err
 
 
+def test_a_broken_pipe_that_is_not_stdout_is_an_error(monkeypatch, capsys):
+    """Another pipe or socket that breaks (a Dask scheduler's connection, say) is reported,
+    not taken for a reader of the output that went away (exit 141 without a word)."""
+    from hsurf.commands import info
+
+    def broken(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(info, "run", broken)
+    assert run("info") == 2
+    assert capsys.readouterr().err == "hsurf: error: Broken pipe\n"
+
+
 def test_the_listed_normal_outputs_are_those_that_work(tmp_path, model, sphere, capsys):
     """The help and the errors list every format that stores normals (.csv and .pts were
     missing), from the format registry."""

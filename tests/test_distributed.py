@@ -581,8 +581,9 @@ def test_inputs_in_different_coordinate_systems_are_not_one_scene(tmp_path):
     tile(folder / "c.las", 90, None)
     model = _tiny_model()
     with pytest.raises(hsurf.InputError, match=r"a.las and .*b.las state different coordinate "
-                                               r'systems \("WGS 84 / UTM zone 10N" and '
-                                               r'"WGS 84 / UTM zone 11N"\).*--independent'):
+                                               r'systems \("WGS 84 / UTM zone 10N" \(EPSG:32610\) '
+                                               r'and "WGS 84 / UTM zone 11N" \(EPSG:32611\)\)'
+                                               r'.*--independent'):
         process_tiles(folder, tmp_path / "out", model=model, workers=1)
     assert not (tmp_path / "out").exists()
     summary = process_tiles(folder, tmp_path / "apart", model=model, workers=1,
@@ -602,6 +603,68 @@ def test_inputs_in_different_coordinate_systems_are_not_one_scene(tmp_path):
     with laspy.open(shared_data("las", "autzen_trim.las")) as reader:
         assert not las_io.CoordinateSystem.of(reader.header).differs_from(
             systems["autzen_trim.las"])
+
+
+def test_one_coordinate_system_written_two_ways_is_one_scene(tmp_path):
+    """EPSG:32610 with and without a citation key (which many writers add), and as WKT1 and
+    WKT2 text, is one system: such tiles were refused as 'different coordinate systems
+    (EPSG:32610 and EPSG:32610)'. Different codes are still told apart."""
+    from laspy.vlrs import known
+
+    def geokeys(citation: str | None, code: int = 32610) -> list:
+        entries = [(1024, 0, 1, 1), (3072, 0, 1, code)]
+        if citation:
+            entries.insert(1, (1026, 34737, len(citation) + 1, 0))
+        keys = known.GeoKeyDirectoryVlr()
+        keys.geo_keys = [known.GeoKeyEntryStruct(*entry) for entry in entries]
+        keys.geo_keys_header.key_directory_version = keys.geo_keys_header.key_revision = 1
+        keys.geo_keys_header.number_of_keys = len(entries)
+        if not citation:
+            return [keys]
+        ascii_params = known.GeoAsciiParamsVlr()
+        ascii_params.strings = [citation]
+        return [keys, ascii_params]
+
+    gen = np.random.default_rng(0)
+
+    def tile(path: Path, x0: float, vlrs: list) -> las_io.CoordinateSystem:
+        header = laspy.LasHeader(point_format=3, version="1.2")
+        header.scales, header.offsets = [0.001] * 3, [500000.0, 4900000.0, 0.0]
+        header.vlrs.extend(vlrs)
+        las = laspy.LasData(header)
+        las.x = 500000 + x0 + gen.uniform(0, 50, 500)
+        las.y, las.z = 4900000 + gen.uniform(0, 50, 500), gen.normal(size=500) * 0.01
+        las.write(path)
+        with laspy.open(path) as reader:
+            return las_io.CoordinateSystem.of(reader.header)
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    plain = tile(folder / "a.las", 0, geokeys(None))
+    cited = tile(folder / "b.las", 45, geokeys("WGS 84 / UTM zone 10N"))
+    assert plain.name == cited.name == "EPSG:32610" and not plain.differs_from(cited)
+    summary = process_tiles(folder, tmp_path / "out", model=_tiny_model(), workers=1)
+    assert summary.ok and len(summary.done) == 2
+    assert tile(tmp_path / "c.las", 0, geokeys(None, 32611)).differs_from(plain)
+
+    def wkt_system(wkt: str) -> las_io.CoordinateSystem:
+        header = laspy.LasHeader(point_format=6, version="1.4")
+        header.vlrs.append(known.WktCoordinateSystemVlr(wkt))
+        return las_io.CoordinateSystem.of(header)
+
+    wkt1 = ('PROJCS["WGS 84 / UTM zone 10N",GEOGCS["WGS 84",DATUM["WGS_1984",SPHEROID["WGS 84",'
+            '6378137,298.257223563]],AUTHORITY["EPSG","4326"]],PROJECTION["Transverse_Mercator"]'
+            ',UNIT["metre",1,AUTHORITY["EPSG","9001"]],AUTHORITY["EPSG","32610"]]')
+    wkt2 = ('PROJCRS["WGS 84 / UTM zone 10N",BASEGEOGCRS["WGS 84",DATUM["World Geodetic System '
+            '1984",ELLIPSOID["WGS 84",6378137,298.257223563]],ID["EPSG",4326]],CONVERSION['
+            '"UTM zone 10N",METHOD["Transverse Mercator",ID["EPSG",9807]]],USAGE[SCOPE["x"],'
+            'BBOX[0,-126,84,-120]],ID["EPSG",32610]]')
+    first, second = wkt_system(wkt1), wkt_system(wkt2)
+    assert first.wkt_code == second.wkt_code == "EPSG:32610"
+    assert not first.differs_from(second)
+    nested_only = wkt_system(wkt1.replace(',AUTHORITY["EPSG","32610"]]', "]"))
+    assert nested_only.wkt_code is None  # the base system's 4326 is not the system's code
+    assert wkt_system(wkt2.replace("32610", "32611")).differs_from(first)
 
 
 def test_an_unreachable_scheduler_leaves_no_output_folder(data, tmp_path):

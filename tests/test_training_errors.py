@@ -178,6 +178,25 @@ def test_a_run_whose_named_shapes_are_missing_is_refused(tmp_path):
         TrainingStream(config, 32, np.random.default_rng(0))
 
 
+def test_a_new_run_from_a_checkpoint_trains_on_every_shape_of_its_data(tmp_path, capsys):
+    """A run started --from-checkpoint is a new run: it trains on the shapes in --data, not
+    on the names its checkpoint recorded (every checkpoint before this change named its
+    shapes: bunny100k, cube100k, stanford-bunny.obj), which failed or left shapes out."""
+    old = tmp_path / "old"
+    config = DataConfig(data_dir=str(data_folder(tmp_path / "d1")), points_per_shape=600,
+                        train_pcpnet=("bunny100k",), train_meshes=(), pool_size=2,
+                        refresh_every=10**6, shapes_per_batch=2, val_synthetic_shapes=1,
+                        val_queries=4)
+    Trainer(old, MODEL, TRAIN, config).train(progress=False)
+    data = data_folder(tmp_path / "d2", ("mine", "yours"))
+    code, text = train(["--run-dir", str(tmp_path / "new"), "--from-checkpoint",
+                        str(old / "weights.pt"), "--data", str(data), "--total-patches", "48",
+                        "--quiet"], capsys)
+    assert code == 0 and f"from {data.resolve()}, mine, yours;" in text, text
+    state = torch.load(tmp_path / "new" / "checkpoint.pt", weights_only=True)
+    assert state["data_description"]["real_shapes"] == ["mine", "yours"]
+
+
 def test_a_data_folder_without_training_shapes_is_refused(tmp_path, capsys):
     (tmp_path / "data" / "pcpnet_format").mkdir(parents=True)
     code, text = train(["--run-dir", str(tmp_path / "run"), "--data", str(tmp_path / "data"),
@@ -281,6 +300,39 @@ def test_a_full_disk_keeps_the_previous_checkpoint(run, tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
         "checkpoint.pt", "log.jsonl", "weights.pt"]  # no temporary file left
     assert (tmp_path / "run" / "checkpoint.pt").read_bytes() == saved
+
+
+def test_weights_beyond_float16_stay_finite_in_weights_pt(run, tmp_path):
+    """weights.pt stores float16 where the values fit; a larger one (a BatchNorm variance,
+    say) became inf, and the file was then refused as not finite."""
+    trainer = Trainer(tmp_path / "run", MODEL, TRAIN, DATA)
+    trainer.load(run / "checkpoint.pt")
+    key, tensor = next((k, v) for k, v in trainer.model.state_dict().items()
+                       if k.endswith("running_var"))
+    tensor.fill_(1e6)
+    trainer.save()
+    stored = torch.load(tmp_path / "run" / "weights.pt", weights_only=True)["model"]
+    assert stored[key].dtype == torch.float32 and bool((stored[key] == 1e6).all())
+    assert sum(v.dtype == torch.float16 for v in stored.values()) > 10  # the rest compact
+    Trainer(tmp_path / "again", MODEL, TRAIN, DATA).load(tmp_path / "run" / "weights.pt")
+
+
+def test_a_killed_saves_temporaries_are_removed_by_the_next_run(run, tmp_path, capsys):
+    """A save killed outright (SIGKILL) leaves its temporary file beside checkpoint.pt; the
+    run's next session removes it (they were left forever, hundreds of MB each)."""
+    import shutil
+
+    shutil.copytree(run, tmp_path / "run")
+    stale = [tmp_path / "run" / ".checkpoint.pt.k1ll3d.tmp.pt",
+             tmp_path / "run" / ".weights.pt.x.tmp.pt"]
+    for path in stale:
+        path.write_bytes(b"partial")
+    keep = tmp_path / "run" / "notes.tmp.pt"
+    keep.write_bytes(b"the user's")
+    code, text = train(["--run-dir", str(tmp_path / "run"), "--total-patches", "48",
+                        "--threads", "1", "--quiet"], capsys)
+    assert code == 0, text
+    assert not any(path.exists() for path in stale) and keep.exists()
 
 
 def test_seed_applies_to_a_new_run_from_a_checkpoint(run, tmp_path, capsys):

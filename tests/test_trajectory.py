@@ -78,28 +78,46 @@ def test_read_from_files(tmp_path):
     wavy = positions + np.column_stack([np.zeros((50, 2)), np.sin(np.arange(50.0))])
     np.savetxt(tmp_path / "time_first.txt", np.column_stack([times, wavy]), fmt="%.17g")
     with pytest.raises(PointCloudFileError, match="time_first.txt: its first column increases "
-                                                  r"throughout .* is the time first"):
+                                                  r"throughout .* either could be the time"):
         hsurf.Trajectory.read(tmp_path / "time_first.txt")
+    # A climbing platform's heights, which dip now and then: as ambiguous.
+    climbing = np.column_stack([positions[:, :2], np.arange(50.0) + 3 * (np.arange(50) % 25 == 0)])
+    np.savetxt(tmp_path / "climbing.txt", np.column_stack([times, climbing]), fmt="%.17g")
+    with pytest.raises(PointCloudFileError, match="climbing.txt: .* either could be the time"):
+        hsurf.Trajectory.read(tmp_path / "climbing.txt")
     # The fix the message suggests: a header naming the columns, time first.
     np.savetxt(tmp_path / "time_first.csv", np.column_stack([times, wavy]), fmt="%.17g",
                delimiter=",", header="time,x,y,z", comments="")
     trajectory = hsurf.Trajectory.read(tmp_path / "time_first.csv")
     np.testing.assert_array_equal(trajectory.times, times)
     np.testing.assert_array_equal(trajectory.positions, wavy)
-    # x y z t of an eastbound drive (x increases) with a little disorder in its times: two
-    # rows swapped are sorted, a repeated time is named (both were taken for t x y z).
+    # x y z t of an eastbound drive (x increases) with a little disorder in its times is as
+    # ambiguous without a header; with one, two rows swapped are sorted and a repeated time
+    # is named.
     swapped = table.copy()
     swapped[[6, 7], 3] = swapped[[7, 6], 3]
     np.savetxt(tmp_path / "swapped.txt", swapped, fmt="%.17g")
-    trajectory = hsurf.Trajectory.read(tmp_path / "swapped.txt")
+    with pytest.raises(PointCloudFileError, match="swapped.txt: .* either could be the time"):
+        hsurf.Trajectory.read(tmp_path / "swapped.txt")
+    np.savetxt(tmp_path / "swapped.csv", swapped, fmt="%.17g", delimiter=",",
+               header="x,y,z,time", comments="")
+    trajectory = hsurf.Trajectory.read(tmp_path / "swapped.csv")
     np.testing.assert_array_equal(trajectory.times, times)
     np.testing.assert_array_equal(trajectory.positions[[0, 5, 8]], positions[[0, 5, 8]])
     repeated = table.copy()
     repeated[7, 3] = repeated[6, 3]
-    np.savetxt(tmp_path / "repeated.txt", repeated, fmt="%.17g")
-    with pytest.raises(PointCloudFileError, match="repeated.txt: trajectory samples 1 times "
+    np.savetxt(tmp_path / "repeated.csv", repeated, fmt="%.17g", delimiter=",",
+               header="x,y,z,time", comments="")
+    with pytest.raises(PointCloudFileError, match="repeated.csv: trajectory samples 1 times "
                                                   "repeat a time"):
-        hsurf.Trajectory.read(tmp_path / "repeated.txt")
+        hsurf.Trajectory.read(tmp_path / "repeated.csv")
+    # A drive that turns back (x not increasing throughout) with its times out of order is
+    # not ambiguous: x y z t, sorted.
+    back = swapped.copy()
+    back[30:, 0] = back[30, 0] - (back[30:, 0] - back[30, 0])
+    np.savetxt(tmp_path / "back.txt", back, fmt="%.17g")
+    trajectory = hsurf.Trajectory.read(tmp_path / "back.txt")
+    np.testing.assert_array_equal(trajectory.times, times)
     (tmp_path / "one.txt").write_text("1 2 3 4\n")
     with pytest.raises(PointCloudFileError, match="one.txt: a trajectory needs at least 2"):
         hsurf.Trajectory.read(tmp_path / "one.txt")

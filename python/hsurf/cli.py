@@ -59,6 +59,18 @@ def _stdout_to_devnull() -> None:
         pass
 
 
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (poll reports an error on it)."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # run as the `hsurf` program, not called from Python
         _accept_ctrl_c()
@@ -69,7 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     except HsurfError as exc:
         print(f"hsurf: error: {exc}", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # the reader of the output went away (`hsurf info | head -1`)
+    except BrokenPipeError as exc:
+        if not _stdout_closed():  # another pipe or socket broke: an error like any other
+            print(f"hsurf: error: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        # The reader of the output went away (`hsurf info | head -1`).
         if argv is None:  # no flush at exit into the closed pipe (another error)
             _stdout_to_devnull()
         return 141  # 128 + SIGPIPE, as the shell reports a writer stopped by it

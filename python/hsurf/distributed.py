@@ -81,7 +81,11 @@ from .engine import (
 )
 from .errors import InputError, ModelError, PointCloudFileError, require
 from .io import las as las_io
-from .io.atomic import atomic_output, check_replaceable, temporary_prefix
+from .io.atomic import (
+    atomic_output,
+    check_replaceable,
+    remove_stale_temporaries,
+)
 from .trajectory import TimeSpan, Trajectory
 
 __all__ = ["DEFAULT_SPLIT_POINTS", "Summary", "TileFailure", "TileResult", "find_inputs",
@@ -611,12 +615,8 @@ def _part_valid(context: dict[str, Any], f: dict[str, Any], cells: list[int], pa
 def _remove_stale_temporaries(out: Path, names: list[str]) -> None:
     """Temporary files atomic writes of killed tasks left beside this run's outputs."""
     for name in names:
-        suffix = Path(name).suffix
-        for stale in out.glob(f"{glob.escape(temporary_prefix(name))}*.tmp{suffix}"):
-            stale.unlink(missing_ok=True)
-        done = out / WORK_FOLDER / "done"
-        for stale in done.glob(f"{glob.escape(temporary_prefix(name + '.json'))}*.tmp.json"):
-            stale.unlink(missing_ok=True)
+        remove_stale_temporaries(out, name)
+        remove_stale_temporaries(out / WORK_FOLDER / "done", name + ".json")
 
 
 def _remove_dead_runs(work: Path) -> None:

@@ -100,16 +100,17 @@ class Trajectory:
                     f"{', '.join(TIME_NAMES)}, or the only other column); it has "
                     f"{', '.join(columns) or 'none'}") from None
             times = np.asarray(attributes[columns[0]], dtype=np.float64)
-            # A time first (t x y z) would leave heights as the times: far from sorted. A
-            # few steps back or repeated are only a file's disorder (the constructor sorts
-            # it, or names the repeated time).
+            # Read as x y z t, a time-first file (t x y z) takes heights for times. When the
+            # first column increases throughout and the last does not, either can be the
+            # time (a climbing platform's heights dip now and then; a file's times can be a
+            # little out of order): ambiguous, so the columns must be named.
             first = points[:, 0]
-            if (len(first) > 2 and np.all(np.diff(first) > 0)
-                    and np.mean(np.diff(times) <= 0) > 0.25):
+            if len(first) > 2 and np.all(np.diff(first) > 0) and not np.all(np.diff(times) > 0):
                 raise PointCloudFileError(
-                    f"{path}: its first column increases throughout and its last does not: "
-                    "is the time first (t x y z)? hsurf takes x y z t without a header; "
-                    "name the columns in a header line (e.g. time,x,y,z), in any order") from None
+                    f"{path}: its first column increases throughout and its last does not, so "
+                    "either could be the time (x y z t, or t x y z?); without a header hsurf "
+                    "would take the last. Name the columns in a header line (e.g. x,y,z,time "
+                    "or time,x,y,z)") from None
         try:
             return cls(times, points)
         except InputError as exc:

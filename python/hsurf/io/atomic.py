@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import stat
 import tempfile
@@ -36,6 +37,15 @@ def temporary_prefix(name: str) -> str:
     while len(os.fsencode(name)) > _NAME_BYTES:
         name = name[:-1]
     return f".{name}."
+
+
+def remove_stale_temporaries(folder: Path, name: str) -> None:
+    """Removes the temporary files that :func:`atomic_output` writes of `folder`/`name` left
+    behind when their process was killed (SIGKILL, a power cut) before it could remove them.
+    Only for a target that no other process is writing."""
+    suffix = Path(name).suffix
+    for stale in Path(folder).glob(f"{glob.escape(temporary_prefix(name))}*.tmp{suffix}"):
+        stale.unlink(missing_ok=True)
 
 
 def no_folder(path: Path, folder: Path) -> PointCloudFileError:

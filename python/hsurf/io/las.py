@@ -162,13 +162,56 @@ def check_point_data(path: Path, header: Any) -> None:
                 f"header) but its {what} begin at byte {start}")
 
 
+#: GeoTIFF keys that only name or describe a system (GTCitation, GeogCitation, PCSCitation):
+#: two files can word them differently for one system.
+_CITATION_KEYS = frozenset({1026, 2049, 3073})
+#: GeoTIFF keys that give a system by its EPSG code: projected, else geographic; vertical.
+_PROJECTED_KEY, _GEOGRAPHIC_KEY, _VERTICAL_KEY = 3072, 2048, 4096
+#: Key values that mean "no code": undefined (0) and user-defined (32767).
+_NO_CODE = (0, 32767)
+
+
+def _wkt_authority(wkt: str) -> str | None:
+    """The authority code of a WKT's outermost system (``AUTHORITY["EPSG","32610"]`` of WKT1,
+    ``ID["EPSG",32610]`` of WKT2, directly inside its outer brackets) as ``EPSG:32610``;
+    None where it states none."""
+    depth, quoted, word, start = 0, False, "", None
+    for i, char in enumerate(wkt):
+        if char == '"':
+            quoted = not quoted
+        elif quoted:
+            continue
+        elif char in "[(":
+            depth += 1
+            if depth == 2 and word.strip().upper() in ("AUTHORITY", "ID"):
+                start = i + 1
+            word = ""
+        elif char in "])":
+            if depth == 2 and start is not None:
+                parts = [part.strip().strip('"') for part in wkt[start:i].split(",")]
+                if len(parts) >= 2 and parts[0] and parts[1]:
+                    return f"{parts[0].upper()}:{parts[1]}"
+                start = None
+            depth -= 1
+            word = ""
+        elif char == ",":
+            word = ""
+        else:
+            word += char
+    return None
+
+
 @dataclass(frozen=True)
 class CoordinateSystem:
-    """What a LAS header states about its coordinate system, for comparing files: each of
-    its WKT and GeoTIFF records normalised (None where absent), and a short name."""
+    """What a LAS header states about its coordinate system, for comparing files: its WKT
+    (normalised) or GeoTIFF keys (without the citation keys) where present, None where absent;
+    the system's authority code where the record gives one (EPSG:..., compared instead of the
+    text: one system can be written in many ways); and a short name."""
 
     wkt: str | None
+    wkt_code: str | None
     geotiff: tuple | None
+    geotiff_code: str | None
     name: str
 
     @classmethod
@@ -177,31 +220,43 @@ class CoordinateSystem:
         wkt = next((" ".join(str(r.string).replace("\0", " ").split()) for r in records
                     if type(r).__name__ == "WktCoordinateSystemVlr"), None) or None
         keys = next((r for r in records if type(r).__name__ == "GeoKeyDirectoryVlr"), None)
-        geotiff = None
-        if keys is not None:
-            params = tuple(  # laspy holds the doubles as ctypes, which compare by identity
-                tuple(getattr(v, "value", v)
-                      for v in (getattr(r, "doubles", None) or getattr(r, "strings", None) or ()))
-                for r in records
-                if type(r).__name__ in ("GeoDoubleParamsVlr", "GeoAsciiParamsVlr"))
-            geotiff = (tuple((k.id, k.tiff_tag_location, k.count, k.value_offset)
-                             for k in keys.geo_keys), params)
+        geotiff, code, wkt_code = None, None, None
         name = "none stated"
+        if keys is not None:
+            doubles = tuple(  # laspy holds the doubles as ctypes, which compare by identity
+                tuple(getattr(v, "value", v) for v in (getattr(r, "doubles", None) or ()))
+                for r in records if type(r).__name__ == "GeoDoubleParamsVlr")
+            geotiff = (tuple((k.id, k.tiff_tag_location, k.count, k.value_offset)
+                             for k in keys.geo_keys if k.id not in _CITATION_KEYS), doubles)
+            codes = {key[0]: key[3] for key in geotiff[0] if key[1] == 0}
+            main = codes.get(_PROJECTED_KEY, codes.get(_GEOGRAPHIC_KEY))
+            if main not in (None, *_NO_CODE):
+                code = f"EPSG:{main}"
+                vertical = codes.get(_VERTICAL_KEY)
+                if vertical not in (None, *_NO_CODE):
+                    code += f"+{vertical}"
+            name = code or "GeoTIFF keys"
         if wkt:
+            wkt_code = _wkt_authority(wkt)
             quoted = wkt.split('"')
             name = f'"{quoted[1]}"' if len(quoted) > 2 else "a WKT"
-        elif geotiff:
-            codes = {key[0]: key[3] for key in geotiff[0] if key[1] == 0}
-            code = codes.get(3072, codes.get(2048))  # projected, else geographic
-            name = f"EPSG:{code}" if code not in (None, 0, 32767) else "GeoTIFF keys"
-        return cls(wkt, geotiff, name)
+            if wkt_code:
+                name += f" ({wkt_code})"
+        return cls(wkt, wkt_code, geotiff, code, name)
 
     def differs_from(self, other: CoordinateSystem) -> bool:
         """True when both state the same kind of record (WKT, or GeoTIFF keys) and those
-        differ; files that state none, or different kinds, cannot be compared."""
+        differ: their authority codes where both give one, else the records themselves.
+        Files that state none, or different kinds, cannot be compared."""
         if self.wkt and other.wkt:
+            if self.wkt_code and other.wkt_code:
+                return self.wkt_code != other.wkt_code
             return self.wkt != other.wkt
-        return bool(self.geotiff and other.geotiff and self.geotiff != other.geotiff)
+        if self.geotiff and other.geotiff:
+            if self.geotiff_code and other.geotiff_code:
+                return self.geotiff_code != other.geotiff_code
+            return self.geotiff != other.geotiff
+        return False
 
 
 def edit_extra_dims(header: Any, add: list[Any] | tuple = (), remove: list[str] | tuple = ()

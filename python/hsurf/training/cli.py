@@ -159,6 +159,9 @@ def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
         model_config = _model_config(model_fields, "--model-config")
         train_config = TrainConfig.from_dict(train_fields)
         data_config = DataConfig.from_dict(state["data_config"])
+        if args.from_checkpoint is not None:  # a new run: every shape of its data, as any new
+            # run (the checkpoint's run may have named its own; older ones always did)
+            data_config = dataclasses.replace(data_config, train_pcpnet=None, train_meshes=None)
         recorded = Path(data_config.data_dir) if data_config.data_dir else None
         if args.data is None and recorded is not None and not recorded.is_dir():
             raise InputError(f"{recorded}: the run's data folder (recorded in {source}) is not "

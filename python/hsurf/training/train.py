@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from ..errors import HsurfError, InputError, PointCloudFileError
-from ..io.atomic import atomic_output
+from ..io.atomic import atomic_output, remove_stale_temporaries
 from .config import WEIGHT_CHOICES, ModelConfig
 from .dataset import (
     DataConfig,
@@ -147,6 +147,19 @@ def hardware_description(device: torch.device) -> str:
     if device.type == "cuda":
         return f"{torch.cuda.get_device_name(device)} (CUDA)"
     return f"{cpu_model_name()}, {torch.get_num_threads()} threads"
+
+
+#: The largest magnitude float16 holds; a tensor beyond it stays float32 in weights.pt.
+FLOAT16_MAX = 65504.0
+
+
+def _stored(tensor: torch.Tensor, weights_only: bool) -> torch.Tensor:
+    """`tensor` as a checkpoint stores it: on the CPU, and in weights.pt (`weights_only`) as
+    float16 where every value fits (a larger one would become infinite)."""
+    if (weights_only and tensor.is_floating_point() and tensor.numel()
+            and float(tensor.detach().abs().max()) <= FLOAT16_MAX):
+        tensor = tensor.half()
+    return tensor.cpu()
 
 
 class TrainingError(HsurfError, RuntimeError):
@@ -276,8 +289,7 @@ class Trainer:
 
     # ----------------------------------------------------------------- checkpoints
     def state(self, weights_only: bool) -> dict:
-        model_state = {k: (v.half() if weights_only and v.is_floating_point() else v).cpu()
-                       for k, v in self.model.state_dict().items()}
+        model_state = {k: _stored(v, weights_only) for k, v in self.model.state_dict().items()}
         state = {
             "format": CHECKPOINT_FORMAT,
             "model_config": self.model_config.to_dict(),
@@ -295,9 +307,8 @@ class Trainer:
             "weights_only": weights_only,
         }
         if self.average is not None:
-            state["model_average"] = {
-                k: (v.half() if weights_only and v.is_floating_point() else v).cpu()
-                for k, v in self.average.items()}
+            state["model_average"] = {k: _stored(v, weights_only)
+                                      for k, v in self.average.items()}
             state["average"] = {"ema_decay": self.train_config.ema_decay,
                                 "since_step": self.average_since_step}
         if not weights_only:
@@ -320,6 +331,8 @@ class Trainer:
                                 f"{self._kept()}")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         for weights_only, name in ((False, "checkpoint.pt"), (True, "weights.pt")):
+            if self._saved_step is None:  # what a killed save of this run's left behind
+                remove_stale_temporaries(self.run_dir, name)
             buffer = io.BytesIO()  # so that a full disk is an OSError with its reason
             torch.save(self.state(weights_only), buffer)
             try:
