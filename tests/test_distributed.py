@@ -646,6 +646,13 @@ def test_one_coordinate_system_written_two_ways_is_one_scene(tmp_path):
     summary = process_tiles(folder, tmp_path / "out", model=_tiny_model(), workers=1)
     assert summary.ok and len(summary.done) == 2
     assert tile(tmp_path / "c.las", 0, geokeys(None, 32611)).differs_from(plain)
+    with_height = geokeys(None)  # a vertical datum beside the same horizontal system
+    with_height[0].geo_keys.append(known.GeoKeyEntryStruct(4096, 0, 1, 5703))
+    with_height[0].geo_keys_header.number_of_keys = 3
+    navd88 = tile(tmp_path / "d.las", 0, with_height)
+    assert navd88.name == "EPSG:32610+5703" and not navd88.differs_from(plain)
+    with_height[0].geo_keys[-1].value_offset = 5773
+    assert tile(tmp_path / "e.las", 0, with_height).differs_from(navd88)
 
     def wkt_system(wkt: str) -> las_io.CoordinateSystem:
         header = laspy.LasHeader(point_format=6, version="1.4")

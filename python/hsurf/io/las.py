@@ -253,8 +253,11 @@ class CoordinateSystem:
                 return self.wkt_code != other.wkt_code
             return self.wkt != other.wkt
         if self.geotiff and other.geotiff:
-            if self.geotiff_code and other.geotiff_code:
-                return self.geotiff_code != other.geotiff_code
+            if self.geotiff_code and other.geotiff_code:  # a vertical code counts where
+                # both give one (a file may leave its heights' datum unstated)
+                mine, theirs = self.geotiff_code.split("+"), other.geotiff_code.split("+")
+                return mine[0] != theirs[0] or (len(mine) == len(theirs) == 2
+                                                and mine[1] != theirs[1])
             return self.geotiff != other.geotiff
         return False
 
