@@ -311,18 +311,24 @@ def test_a_tile_that_always_fails_is_reported_and_the_others_complete(data, clie
     assert_equals_reference(data, out, TILES)
 
 
+def _run_with_simple_las_in_the_way(data, out: Path, error: str) -> None:
+    """A tiles run into `out`, where something stands in simple.las's output place: that file
+    alone fails, at once, with `error`; the others complete."""
+    summary = process_tiles(data.tiles, out, model=data.model, workers=1,
+                            memory_budget_mb=BUDGET)
+    (failure,) = summary.failed
+    assert failure.input.name == "simple.las" and failure.attempts == 1
+    assert f"simple.las: {error}" in failure.error and not failure.traceback
+    assert sorted(r.input.name for r in summary.done) == TILES
+
+
 def test_a_pipe_in_the_way_of_an_output_fails_that_file_before_any_work(data, tmp_path):
     """A pipe (or device) where a file's output goes would be replaced by the output's
     rename: that file fails on the client, and the pipe stays."""
     out = tmp_path / "out"
     out.mkdir()
     os.mkfifo(out / "simple.las")
-    summary = process_tiles(data.tiles, out, model=data.model, workers=1,
-                            memory_budget_mb=BUDGET)
-    (failure,) = summary.failed
-    assert failure.input.name == "simple.las" and failure.attempts == 1
-    assert "simple.las: is not a regular file" in failure.error and not failure.traceback
-    assert sorted(r.input.name for r in summary.done) == TILES
+    _run_with_simple_las_in_the_way(data, out, "is not a regular file")
     assert stat.S_ISFIFO(os.stat(out / "simple.las").st_mode)
 
 
@@ -331,12 +337,7 @@ def test_a_folder_in_the_way_of_an_output_fails_that_file_before_any_work(data, 
     for it (its points still serve as its neighbours' halo); the other files complete."""
     out = tmp_path / "out"
     (out / "simple.las" / "keep").mkdir(parents=True)
-    summary = process_tiles(data.tiles, out, model=data.model, workers=1,
-                            memory_budget_mb=BUDGET)
-    (failure,) = summary.failed
-    assert failure.input.name == "simple.las" and failure.attempts == 1
-    assert "simple.las: is a folder, not a file name" in failure.error and not failure.traceback
-    assert sorted(r.input.name for r in summary.done) == TILES
+    _run_with_simple_las_in_the_way(data, out, "is a folder, not a file name")
     assert (out / "simple.las" / "keep").is_dir()  # left as it was
     for name, mask in zip(TILES, data.masks, strict=True):  # simple.las's points in halos
         angle = angle_deg(normals_of(laspy.read(out / name)),

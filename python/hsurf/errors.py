@@ -42,6 +42,13 @@ class MissingDependencyError(HsurfError, ImportError):
     package and the extra that installs it, e.g. ``pip install 'hsurf[train]'``)."""
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of `exc`'s message (a library's rest is often debugging context), or
+    its class name when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def require(module: str, extra: str, feature: str) -> None:
     """Raises MissingDependencyError unless `module` can be imported."""
     import importlib.util

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, MissingDependencyError, PointCloudFileError
+from ..errors import InputError, MissingDependencyError, PointCloudFileError, first_line
 from ._common import (
     INTENSITY_LIMITS,
     NORMALS,
@@ -89,12 +89,6 @@ def check_backend(path: Path | None = None) -> None:
     """MissingDependencyError, before any work, when pye57 is not installed (`path`: the
     file to be written, for :class:`hsurf.io.formats.Format`'s check)."""
     _libe57()
-
-
-def _message(exc: Exception) -> str:
-    """The first line of a libE57Format error (the rest is its debugging context)."""
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _typed(libe57: Any, node: Any) -> Any:
@@ -273,7 +267,7 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
     try:
         image = libe57.ImageFile(str(path), "r")
     except libe57.E57Exception as exc:
-        raise PointCloudFileError(f"{path}: not a readable E57 file: {_message(exc)}") from None
+        raise PointCloudFileError(f"{path}: not a readable E57 file: {first_line(exc)}") from None
     try:
         root = image.root()
         if not root.isDefined("data3D") or root["data3D"].childCount() == 0:
@@ -283,7 +277,7 @@ def read_e57(path: Path) -> tuple[np.ndarray, Attributes]:
         posed = all(data3d[i].isDefined("pose") for i in range(data3d.childCount()))
         origins = np.array([_translation(data3d[i]) for i in range(data3d.childCount())])
     except libe57.E57Exception as exc:
-        raise PointCloudFileError(f"{path}: cannot read as E57: {_message(exc)}") from None
+        raise PointCloudFileError(f"{path}: cannot read as E57: {first_line(exc)}") from None
     finally:
         image.close()
     points = np.concatenate([cloud for cloud, _, _ in scans])
@@ -539,7 +533,7 @@ def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
     try:
         image = libe57.ImageFile(str(path), "w")
     except libe57.E57Exception as exc:
-        raise OSError(_message(exc)) from None
+        raise OSError(first_line(exc)) from None
     closing = False
     try:
         _root(libe57, image)
@@ -556,6 +550,6 @@ def write_e57(path: Path, points: np.ndarray, normals: np.ndarray | None,
             image.cancel()  # closes and deletes the unfinished file
         if isinstance(exc, libe57.E57Exception | IndexError):
             # libE57 reports a full disk as its own error, from a write or from close()
-            failed = closing or _message(exc).endswith(_IO_ERRORS)
-            raise (OSError if failed else ValueError)(_message(exc)) from None
+            failed = closing or first_line(exc).endswith(_IO_ERRORS)
+            raise (OSError if failed else ValueError)(first_line(exc)) from None
         raise

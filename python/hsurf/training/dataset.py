@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from ..cloud import Cloud
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, MissingDependencyError, first_line
 from .data.corruption import corrupt_sample
 from .data.mesh_sampling import sample_mesh_file
 from .data.pcpnet import PcpnetFormatError, read_shape
 from .data.shapes import random_shape
-from .data.surface_sample import SurfaceSample
+from .data.surface_sample import SurfaceSample, unit_vectors
 
 #: Validation variants: name -> (noise fraction of the bbox diagonal, density variant).
 VARIANTS: dict[str, tuple[float, str]] = {
@@ -163,10 +163,6 @@ def validation_shape_names(config: DataConfig) -> list[str]:
             if (folder / f"{name}.xyz").exists() or (folder / f"{name}.normals").exists()]
 
 
-def _unit_normals(normals: np.ndarray) -> np.ndarray:
-    return (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
-
-
 def read_pcpnet_sample(folder: Path, name: str, min_points: int = 0,
                        purpose: str = "a training shape") -> SurfaceSample:
     """PCPNet shape `name` of `folder` with unit normals; InputError naming the file for a
@@ -179,7 +175,7 @@ def read_pcpnet_sample(folder: Path, name: str, min_points: int = 0,
     if len(shape) < min_points:
         raise InputError(f"{folder / name}.xyz: {len(shape)} points; {purpose} needs at least "
                          f"{min_points}")
-    return SurfaceSample(shape.points, _unit_normals(shape.normals), "pcpnet")
+    return SurfaceSample(shape.points, unit_vectors(shape.normals), "pcpnet")
 
 
 def sample_mesh_sample(path: Path, rng: np.random.Generator, points: int) -> SurfaceSample:
@@ -194,8 +190,7 @@ def sample_mesh_sample(path: Path, rng: np.random.Generator, points: int) -> Sur
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, not a mesh file") from None
     except Exception as exc:  # trimesh's parsers raise many kinds on a broken file
-        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        text = text.removeprefix(f"{path}: ")
+        text = first_line(exc).removeprefix(f"{path}: ")
         raise InputError(f"{path}: not a usable mesh ({text})") from None
 
 

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import HsurfError, InputError, PointCloudFileError
+from ..errors import HsurfError, InputError, PointCloudFileError, first_line
 from ..io.atomic import atomic_output, remove_stale_temporaries
 from .config import WEIGHT_CHOICES, ModelConfig
 from .dataset import (
@@ -165,12 +165,6 @@ def _stored(tensor: torch.Tensor, weights_only: bool) -> torch.Tensor:
 class TrainingError(HsurfError, RuntimeError):
     """Training cannot go on (the loss diverged, a checkpoint cannot be saved); the
     checkpoints saved before are kept."""
-
-
-def first_line(exc: BaseException) -> str:
-    """The first line of `exc`'s message, or its class name when it has none."""
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _key_summary(keys: list[str], shown: int = 3) -> str:
