@@ -245,6 +245,8 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         f"{learning_rate(TrainConfig.from_dict(st['schedule']), st['from_patches']):.0e} "
         f"at its start, decay every {st['schedule']['decay_every_patches']:,} patches"
         + (f", point loss weight {st['schedule'].get('point_loss_weight', 1.0):g}"
+           + (", its points weighed as fast mode merges them"
+              if st['schedule'].get('point_loss_weighting') == "merge" else "")
            if st['model_config'].get('point_head') else "")
         + (", density variants (uniform, gradient, striped) "
            + " / ".join(f"{w:g}" for w in st["density_weights"])

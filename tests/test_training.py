@@ -259,7 +259,8 @@ def test_export_refuses_a_model_that_fails_parity(trained_run, tmp_path, monkeyp
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
-def test_point_head_trains_and_exports(tmp_path):
+@pytest.mark.parametrize("weighting", ["uniform", "merge"])
+def test_point_head_trains_and_exports(tmp_path, weighting):
     from dataclasses import replace
 
     from hsurf.training.export import export_checkpoint
@@ -270,9 +271,13 @@ def test_point_head_trains_and_exports(tmp_path):
         normal, weights, points = model(torch.randn(2, 32, 3) * 0.3)
     assert points.shape == (2, 8, 3)
     torch.testing.assert_close(points.norm(dim=-1), torch.ones(2, 8))
-    train_cfg = TrainConfig(batch_size=8, total_patches=32, val_every_patches=32, threads=1)
+    train_cfg = TrainConfig(batch_size=8, total_patches=32, val_every_patches=32, threads=1,
+                            point_loss_weighting=weighting)
     trainer = Trainer(tmp_path / "run", cfg, train_cfg, DATA)
     metrics = trainer.train(progress=False)
+    log = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
+    steps = [r for r in map(json.loads, log) if r["kind"] == "train"]
+    assert steps and all(np.isfinite(r["point_sin"]) for r in steps)
     assert "points:clean" in metrics and np.isfinite(metrics["points:clean"])
     assert np.isfinite(metrics["points_merged:clean"])
     out = tmp_path / "p2p.onnx"
@@ -549,6 +554,76 @@ def test_training_loss_weights_the_point_head_term():
         expected = base + weight * 0.1 * point_sin_loss(outputs[2], points)
         torch.testing.assert_close(loss, expected)
         assert "point_sin" in parts
+
+
+def test_merge_weighting_weighs_the_point_head_term_as_fast_mode_merges():
+    from hsurf.training.train import (
+        merge_weights,
+        merge_weights_torch,
+        point_sin_loss,
+        training_loss,
+    )
+
+    torch.manual_seed(0)
+    raw = torch.randn(4, 32, 3)
+    order = torch.argsort(torch.linalg.vector_norm(raw, dim=-1), dim=1)
+    patches = torch.gather(raw, 1, order.unsqueeze(-1).expand(-1, -1, 3))  # sorted, as patches
+    normals = torch.nn.functional.normalize(torch.randn(4, 3), dim=-1)
+    truth = torch.nn.functional.normalize(torch.randn(4, 8, 3), dim=-1)
+    # Predictions exact at the 4 points nearest the seed, wrong (90 degrees) at the other 4.
+    wrong = torch.nn.functional.normalize(torch.cross(truth, torch.randn(4, 8, 3), dim=-1), dim=-1)
+    pred = torch.cat([truth[:, :4], wrong[:, 4:]], dim=1)
+    outputs = (torch.nn.functional.normalize(torch.randn(4, 3), dim=-1), torch.rand(4, 8), pred)
+
+    weights = merge_weights_torch(patches[:, :8])
+    np.testing.assert_allclose(weights.numpy(), merge_weights(patches[:, :8].numpy()), rtol=1e-6)
+    assert bool((weights[:, :-1] >= weights[:, 1:]).all()) and bool((weights > 0).all())
+    base, _ = training_loss(outputs[:2], patches, normals)
+    uniform, parts_u = training_loss(outputs, patches, normals, truth, 1.0, "uniform")
+    merged, parts_m = training_loss(outputs, patches, normals, truth, 1.0, "merge")
+    torch.testing.assert_close(parts_u["point_sin"], torch.tensor(0.5))
+    # Merge weighting: sum(w * sin) / sum(w), here the far points' share of the weight.
+    share = weights[:, 4:].sum() / weights.sum()
+    torch.testing.assert_close(parts_m["point_sin"], share)
+    torch.testing.assert_close(merged, base + 0.1 * share)
+    assert float(share) < 0.5  # the far points count less than alike
+    torch.testing.assert_close(point_sin_loss(pred, truth, torch.ones(4, 8)),
+                               point_sin_loss(pred, truth))
+    # A patch whose points all sit on the seed weighs them alike, without NaN.
+    assert bool((merge_weights_torch(torch.zeros(2, 8, 3)) == 1.0).all())
+
+
+def test_training_patches_are_sorted_by_distance_to_the_seed():
+    # The merge weighting takes r as the M-th point's distance: it needs sorted patches.
+    stream = TrainingStream(DATA, 32, np.random.default_rng(5))
+    patches = stream.next_batch(12)[0]
+    d = np.linalg.norm(patches, axis=-1)
+    assert np.all(np.diff(d, axis=1) >= -1e-6)
+
+
+def test_cli_point_loss_weighting_is_recorded_and_kept_on_resume(trained_run, tmp_path, capsys):
+    import shutil
+
+    from hsurf import cli
+    from hsurf.training.train import TrainConfig, load_checkpoint
+
+    run, trainer, _ = trained_run
+    assert trainer.train_config.point_loss_weighting == "uniform"
+    shutil.copy(run / "checkpoint.pt", tmp_path / "checkpoint.pt")
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "88",
+                     "--point-loss-weighting", "merge", "--threads", "1", "--quiet"]) == 0
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["train_config"]["point_loss_weighting"] == "merge"
+    assert [st["schedule"]["point_loss_weighting"] for st in state["stages"]][-1] == "merge"
+    assert cli.main(["train", "--run-dir", str(tmp_path), "--total-patches", "96",
+                     "--threads", "1", "--quiet"]) == 0
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert state["patches_seen"] == 96 and state["train_config"]["point_loss_weighting"] == "merge"
+    with pytest.raises(ValueError, match="point_loss_weighting must be one of uniform, merge"):
+        TrainConfig(point_loss_weighting="gaussian")
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--run-dir", str(tmp_path), "--point-loss-weighting", "gaussian"])
+    assert "--point-loss-weighting: invalid choice: 'gaussian'" in capsys.readouterr().err
 
 
 def test_seed_point_targets_repeat_the_seed_normal_over_the_point_head():

@@ -90,6 +90,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the point head's term in the loss (the term is this x "
                         "0.1 x its mean sine error; the seed head's is 0.1 x its own); "
                         "default: 1 for a new run, the run's setting when resuming")
+    parser.add_argument("--point-loss-weighting", choices=("uniform", "merge"), default=None,
+                        help="how the point head's term weighs a patch's points: alike "
+                        "(uniform) or as fast mode's merge weighs their predictions, "
+                        "exp(-2 (d/r)^2) with d a point's distance to the seed and r the "
+                        "farthest's (merge); default: uniform for a new run, the run's setting "
+                        "when resuming")
     parser.add_argument("--density-weights", type=_non_negative, nargs=3, default=None,
                         action=_DensityWeights,
                         metavar=("UNIFORM", "GRADIENT", "STRIPED"),

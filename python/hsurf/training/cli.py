@@ -173,6 +173,7 @@ def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
             "bf16": getattr(args, "bf16", None),
             "ema_decay": getattr(args, "ema_decay", None),
             "point_loss_weight": getattr(args, "point_loss_weight", None),
+            "point_loss_weighting": getattr(args, "point_loss_weighting", None),
         }.items() if v is not None}
         train_config = TrainConfig.from_dict({**train_config.to_dict(), **overrides,
                                               "threads": args.threads})
@@ -193,6 +194,7 @@ def _run(args: argparse.Namespace, handler: _StopOnSignal | None = None) -> int:
             bf16=bool(getattr(args, "bf16", None)),
             ema_decay=getattr(args, "ema_decay", None) or 0.0,
             point_loss_weight=1.0 if args.point_loss_weight is None else args.point_loss_weight,
+            point_loss_weighting=getattr(args, "point_loss_weighting", None) or "uniform",
         )
         data_config = DataConfig(data_dir=data_dir)
         if density is not None:

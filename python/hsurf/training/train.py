@@ -55,6 +55,8 @@ from .loss import hsurf_loss
 from .model import HSurfNet
 
 CHECKPOINT_FORMAT = "hsurf-checkpoint-1"
+#: choices of TrainConfig.point_loss_weighting
+POINT_LOSS_WEIGHTINGS = ("uniform", "merge")
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,9 @@ class TrainConfig:
     threads: int = 2
     bf16: bool = False  #: bfloat16 autocast of the forward pass (CPU or CUDA)
     point_loss_weight: float = 1.0  #: weight of the point head's 0.1 * sin loss (if any)
+    #: how the point head's loss weighs a patch's M points: "uniform" (alike) or "merge"
+    #: (as fast mode's merge weighs their predictions, see :func:`merge_weights`)
+    point_loss_weighting: str = "uniform"
     ema_decay: float = 0.0  #: per-step decay of the weight average (0: none; see above)
 
     def __post_init__(self) -> None:
@@ -80,6 +85,10 @@ class TrainConfig:
         if not (self.point_loss_weight >= 0.0 and math.isfinite(self.point_loss_weight)):
             raise ValueError(f"point_loss_weight must be a finite number >= 0, "
                              f"got {self.point_loss_weight!r}")
+        if self.point_loss_weighting not in POINT_LOSS_WEIGHTINGS:
+            raise ValueError(f"point_loss_weighting must be one of "
+                             f"{', '.join(POINT_LOSS_WEIGHTINGS)}, "
+                             f"got {self.point_loss_weighting!r}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
 
@@ -92,21 +101,40 @@ class TrainConfig:
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
-def point_sin_loss(pred: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
-    """Mean |n_hat x n| over (B, M, 3) unit predictions and ground truths (unoriented)."""
+def point_sin_loss(pred: torch.Tensor, truth: torch.Tensor,
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean |n_hat x n| over (B, M, 3) unit predictions and ground truths (unoriented); with
+    (B, M) `weights`, their weighted mean."""
     truth = torch.nn.functional.normalize(truth, dim=-1)
-    return torch.linalg.vector_norm(torch.cross(pred, truth, dim=-1), dim=-1).mean()
+    sin = torch.linalg.vector_norm(torch.cross(pred, truth, dim=-1), dim=-1)
+    if weights is None:
+        return sin.mean()
+    return (weights * sin).sum() / weights.sum()
+
+
+def merge_weights_torch(points: torch.Tensor) -> torch.Tensor:
+    """:func:`merge_weights` of (B, M, 3) patch points (sorted by distance to the seed) as a
+    (B, M) tensor: exp(-2 (d / r)^2)."""
+    d = torch.linalg.vector_norm(points, dim=-1)
+    r = d[:, -1:]
+    t = torch.where(r > 0, d / torch.where(r > 0, r, torch.ones_like(r)), torch.zeros_like(d))
+    return torch.exp(-2.0 * t.square())
 
 
 def training_loss(outputs: tuple[torch.Tensor, ...], patches: torch.Tensor,
                   normals: torch.Tensor, point_normals: torch.Tensor | None = None,
-                  point_loss_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+                  point_loss_weight: float = 1.0,
+                  point_loss_weighting: str = "uniform") -> tuple[torch.Tensor, dict]:
     """The loss a training step minimises: :func:`hsurf_loss` of the seed normal and weights,
     plus ``point_loss_weight * 0.1 *`` :func:`point_sin_loss` of the point head's (B, M, 3)
-    output against ``point_normals`` when the model has one. Returns (loss, parts)."""
+    output against ``point_normals`` when the model has one, its M points weighed alike
+    (``"uniform"``) or as fast mode merges them (``"merge"``). Returns (loss, parts)."""
     loss, parts = hsurf_loss(outputs[0].float(), outputs[1].float(), patches, normals)
     if len(outputs) > 2 and point_normals is not None:
-        point_sin = point_sin_loss(outputs[2].float(), point_normals)
+        weights = None
+        if point_loss_weighting == "merge":
+            weights = merge_weights_torch(patches[:, :point_normals.shape[1]].float())
+        point_sin = point_sin_loss(outputs[2].float(), point_normals, weights)
         loss = loss + point_loss_weight * 0.1 * point_sin
         parts = {**parts, "point_sin": point_sin.detach()}
     return loss, parts
@@ -526,7 +554,8 @@ class Trainer:
                     outputs = self.model(x)
                 point_normals = (torch.from_numpy(batch[2]).to(self.device)
                                  if len(outputs) > 2 else None)
-                loss, parts = training_loss(outputs, x, n, point_normals, cfg.point_loss_weight)
+                loss, parts = training_loss(outputs, x, n, point_normals, cfg.point_loss_weight,
+                                            cfg.point_loss_weighting)
                 loss_value = float(loss.detach())
                 if not math.isfinite(loss_value):
                     raise TrainingError(
