@@ -544,12 +544,48 @@ def test_a_killed_client_takes_its_workers_and_its_run_folder_goes_next_time(tmp
     context = json.loads((dead_run / "context.json").read_text())
     context["client"]["pid"] = os.getpid()
     (live / "context.json").write_text(json.dumps(context))
+    # Nor does one whose client ran in another container of this machine: its pid, dead here,
+    # means nothing in that container's pid namespace.
+    other = out / WORK_FOLDER / "run-other-container"
+    other.mkdir()
+    context["client"].update(pid=process.pid, pid_namespace="pid:[1]")
+    (other / "context.json").write_text(json.dumps(context))
     (folder / "lone-star.laz").unlink()  # a short second run: only its cleanup matters here
     (folder / "simple.las").write_bytes(shared_data("las", "simple.las").read_bytes())
     summary = process_tiles(folder, out, workers=1, memory_budget_mb=BUDGET,
                             model=_tiny_model())
     assert summary.ok
-    assert sorted(p.name for p in (out / WORK_FOLDER).glob("run-*")) == ["run-live"]
+    assert sorted(p.name for p in (out / WORK_FOLDER).glob("run-*")) == [
+        "run-live", "run-other-container"]
+
+
+def test_a_client_is_judged_dead_only_where_its_pid_can_be_looked_up():
+    """Liveness of a run's client was judged by host name and pid alone: a client in another
+    container sharing the host's name (Docker's host network) was taken for dead, and its live
+    run's folder removed, whenever its pid was not one of this container's."""
+    import subprocess
+    import sys
+
+    from hsurf.distributed import _client_identity, _client_is_dead
+
+    own = _client_identity()
+    assert own["host"] and own["pid"] == os.getpid()
+    if sys.platform.startswith("linux"):
+        assert own["pid_namespace"].startswith("pid:") and len(own["boot"]) > 8
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    dead = {**own, "pid": ended.pid}
+    assert not _client_is_dead(own, own)  # this process
+    assert _client_is_dead(dead, own)
+    assert not _client_is_dead({**dead, "host": own["host"] + "-other"}, own)
+    assert not _client_is_dead({**dead, "pid_namespace": "pid:[1]"}, own)  # another container
+    # A boot of this machine that has ended: every process of it has, whatever its pid.
+    assert _client_is_dead({**own, "boot": "an-earlier-boot"}, own)
+    # A record of an earlier version (host and pid only) is judged as it was.
+    assert _client_is_dead({"host": own["host"], "pid": ended.pid}, own)
+    assert not _client_is_dead({"host": own["host"], "pid": os.getpid()}, own)
+    for broken in (None, [], {"host": own["host"]}, {**own, "pid": "x"}, {**own, "pid": 2**80}):
+        assert not _client_is_dead(broken, own)
 
 
 def test_inputs_in_different_coordinate_systems_are_not_one_scene(tmp_path):

@@ -326,7 +326,7 @@ def process_tiles(
                 "split_points": int(split_points),
                 "scratch": str(scratch),
                 "run": run_dir.name,
-                "client": {"host": socket.gethostname(), "pid": os.getpid()},
+                "client": _client_identity(),
             }
             if isinstance(viewpoint, Trajectory):  # read by the workers, from the shared folder
                 context["trajectory"] = str(run_dir / "trajectory.npy")
@@ -619,22 +619,47 @@ def _remove_stale_temporaries(out: Path, names: list[str]) -> None:
         remove_stale_temporaries(out / WORK_FOLDER / "done", name + ".json")
 
 
+def _client_identity() -> dict[str, Any]:
+    """Who runs this client, as a run's context records it: host name and pid, and on Linux
+    the kernel's boot id and the pid namespace (containers sharing the host's name, as with
+    Docker's host network, have their own), so that a later run can judge whether it lives."""
+    identity: dict[str, Any] = {"host": socket.gethostname(), "pid": os.getpid()}
+    with contextlib.suppress(OSError):
+        identity["boot"] = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    with contextlib.suppress(OSError):
+        identity["pid_namespace"] = os.readlink("/proc/self/ns/pid")
+    return identity
+
+
+def _client_is_dead(client: Any, own: dict[str, Any]) -> bool:
+    """True when the client a run's context names (`client`) has surely ended, judged from
+    this process (`own`, :func:`_client_identity`): same host and a boot of it that has
+    ended since, or same host, boot and pid namespace and no process of that pid. A client of
+    another host, or of another pid namespace (another container) of the same boot, or a
+    record this cannot read, is not judged (False)."""
+    if not isinstance(client, dict) or client.get("host") != own["host"]:
+        return False  # another machine's (or an older version's) run: not ours to judge
+    if "boot" in client and "boot" in own and client["boot"] != own["boot"]:
+        return True  # the machine has restarted since
+    if client.get("pid_namespace", own.get("pid_namespace")) != own.get("pid_namespace"):
+        return False  # another container's: its pids are not ours to look up
+    try:
+        os.kill(int(client["pid"]), 0)
+        return False  # still running
+    except ProcessLookupError:
+        return True
+    except (OSError, KeyError, TypeError, ValueError, OverflowError):
+        return False
+
+
 def _remove_dead_runs(work: Path) -> None:
     """The run folders (and task scratch) of earlier runs whose client was killed before it
-    could remove them (SIGKILL, the OOM killer), where that client ran on this machine and no
-    longer lives."""
-    host = socket.gethostname()
+    could remove them (SIGKILL, the OOM killer, a restart of the machine), where that client
+    ran on this machine (:func:`_client_is_dead`)."""
+    own = _client_identity()
     for run_dir in work.glob("run-*"):
         context = _read_json(run_dir / "context.json")
-        client = (context or {}).get("client")
-        if not isinstance(client, dict) or client.get("host") != host:
-            continue  # another machine's (or an older version's) run: not ours to judge
-        try:
-            os.kill(int(client["pid"]), 0)
-            continue  # still running
-        except ProcessLookupError:
-            pass
-        except (OSError, KeyError, TypeError, ValueError):
+        if not isinstance(context, dict) or not _client_is_dead(context.get("client"), own):
             continue
         scratch = Path(str(context.get("scratch", run_dir)))
         if scratch != run_dir:
