@@ -272,7 +272,7 @@ def test_point_head_trains_and_exports(tmp_path, weighting):
     assert points.shape == (2, 8, 3)
     torch.testing.assert_close(points.norm(dim=-1), torch.ones(2, 8))
     train_cfg = TrainConfig(batch_size=8, total_patches=32, val_every_patches=32, threads=1,
-                            point_loss_weighting=weighting)
+                            log_every_steps=1, point_loss_weighting=weighting)
     trainer = Trainer(tmp_path / "run", cfg, train_cfg, DATA)
     metrics = trainer.train(progress=False)
     log = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
@@ -649,7 +649,7 @@ def test_validation_weighs_point_errors_as_fast_mode_merges_them():
     patches = np.take_along_axis(patches, order[..., None], axis=1)
     weights = merge_weights(patches[:, :4])
     d = np.linalg.norm(patches[:, :4], axis=-1)
-    np.testing.assert_allclose(weights, np.exp(-2 * (d / d[:, -1:]) ** 2))
+    np.testing.assert_allclose(weights, np.exp(-2 * (d / d[:, -1:]) ** 2), rtol=1e-6)
     assert np.all(weights[:, 0] == 1.0) and np.allclose(weights[:, -1], np.exp(-2.0))
     assert np.all(merge_weights(np.zeros((1, 4, 3))) == 1.0)  # all at the seed: no 0 / 0
 

@@ -252,12 +252,10 @@ def merge_weights(points: np.ndarray) -> np.ndarray:
     """(B, M) fast mode's merge weights of (B, M, 3) patch points sorted by distance to the seed.
 
     exp(-2 (d / r)^2), d = a point's distance to the seed (the origin), r = the last point's,
-    as ``cpp/src/engine.cpp`` weighs each point-head prediction (reach = M).
+    as ``cpp/src/engine.cpp`` weighs each point-head prediction (reach = M); computed by
+    :func:`merge_weights_torch`, which the merge-weighted training loss uses.
     """
-    d = np.linalg.norm(points, axis=-1)
-    r = d[:, -1:]
-    t = np.divide(d, r, out=np.zeros_like(d), where=r > 0)
-    return np.exp(-2.0 * t**2)
+    return merge_weights_torch(torch.from_numpy(np.ascontiguousarray(points))).numpy()
 
 
 def _angles_degrees(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
