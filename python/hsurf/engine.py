@@ -117,6 +117,14 @@ class Engine:
             points lie on a smooth surface, so fine detail is kept, `fast_smoothing` where
             they scatter, so noise is averaged out (cpp/include/hsurf/smoothing.hpp). A value
             >= `fast_smoothing` keeps k fixed.
+        fast_seed_share: 0 (default), or a share s in (0, 1]: in fast mode each estimated
+            point also gets its own patch's seed-head normal (per-point mode's), and the
+            result is the unit vector along (1 - s) fast + s seed. The two heads err
+            differently, so a blend is more accurate than either, at the cost of one patch
+            per estimated point (per-point mode's speed): meant for `indices` that are a small
+            part of the cloud, as in an evaluation on query points. On the query points of
+            48 tuning clouds (`bench/seed_blend.py --shapes 8`) s = 0.25 gave 5.61 degrees
+            against 5.69 for fast mode alone and 6.08 for per-point mode.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
@@ -140,6 +148,7 @@ class Engine:
         fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
         fast_smoothing_fit: str = DEFAULT_FAST_SMOOTHING_FIT,
         fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
+        fast_seed_share: float = 0.0,
     ) -> None:
         self.threads = check_threads(threads)
         check_mode(mode)
@@ -148,6 +157,7 @@ class Engine:
         self.fast_smoothing = fast_smoothing
         self.fast_smoothing_fit = fast_smoothing_fit
         self.fast_smoothing_min = fast_smoothing_min
+        self.fast_seed_share = fast_seed_share
         if device not in ("cpu", "cuda"):
             raise InputError(f"device must be 'cpu' or 'cuda', not {device!r}")
         if batch_size is not None and (
@@ -229,6 +239,18 @@ class Engine:
     @fast_smoothing_min.setter
     def fast_smoothing_min(self, value: int) -> None:
         self._fast_smoothing_min = _neighbour_count(value, "fast_smoothing_min")
+
+    @property
+    def fast_seed_share(self) -> float:
+        """Share in [0, 1] of each point's seed-head normal blended into fast mode's (0:
+        none; see :class:`Engine`); settable."""
+        return self._fast_seed_share
+
+    @fast_seed_share.setter
+    def fast_seed_share(self, value: float) -> None:
+        if not is_real(value) or not 0.0 <= value <= 1.0:
+            raise InputError(f"fast_seed_share must be a number in [0, 1], not {value!r}")
+        self._fast_seed_share = float(value)
 
     @property
     def fast_smoothing_fit(self) -> str:
@@ -319,9 +341,39 @@ class Engine:
             )
         if cloud is None:
             cloud = Cloud(array, threads=self.threads)
+        if self.mode == "fast" and self.fast_seed_share > 0.0:
+            return self._estimate_blend(cloud, queries, progress)
         if self.mode == "fast":
             return self._estimate_fast(cloud, queries, progress)
         return self._engine.estimate(cloud._native, queries, progress)
+
+    def _estimate_blend(
+        self,
+        cloud: Cloud,
+        queries: np.ndarray | None,
+        progress: Callable[[int, int], None] | None,
+    ) -> np.ndarray:
+        """Fast mode blended with per-point mode by `fast_seed_share` (see :class:`Engine`);
+        a row known to one of the two only takes that one's normal. Progress goes from 0 to
+        1,000 over both passes (fast mode's, then per-point mode's)."""
+        halves: list[Callable[[int, int], None] | None] = [None, None]
+        if progress is not None:
+            user_progress = progress
+            for half in (0, 1):
+                def report(done: int, total: int, half: int = half) -> None:
+                    user_progress(500 * half + (500 * done // total if total else 500), 1000)
+                halves[half] = report
+        fast = self._estimate_fast(cloud, queries, halves[0]).astype(np.float64)
+        seed = self._engine.estimate(cloud._native, queries, halves[1]).astype(np.float64)
+        seed *= np.where(np.sum(fast * seed, axis=1, keepdims=True) < 0, -1.0, 1.0)
+        share = self.fast_seed_share
+        fast_known = np.isfinite(fast).all(axis=1, keepdims=True)
+        seed_known = np.isfinite(seed).all(axis=1, keepdims=True)
+        mixed = np.where(fast_known & seed_known, (1.0 - share) * fast + share * seed,
+                         np.where(fast_known, fast, seed))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mixed /= np.linalg.norm(mixed, axis=1, keepdims=True)
+        return mixed.astype(np.float32)
 
     def _estimate_fast(
         self,
@@ -376,15 +428,16 @@ def estimate_normals(
     fast_coverage: int | None = None,
     fast_smoothing: int = DEFAULT_FAST_SMOOTHING,
     fast_smoothing_min: int = DEFAULT_FAST_SMOOTHING_MIN,
+    fast_seed_share: float = 0.0,
 ) -> np.ndarray:
     """Unit normals (N, 3) or (len(indices), 3) float32 with a one-off :class:`Engine`.
 
     `points` is (N, 3) float32/float64 or a :class:`Cloud`; `mode`, `fast_coverage`,
-    `fast_smoothing` and `fast_smoothing_min` are as in :class:`Engine`.
+    `fast_smoothing`, `fast_smoothing_min` and `fast_seed_share` are as in :class:`Engine`.
     """
     return Engine(model=model, threads=threads, mode=mode, fast_coverage=fast_coverage,
-                  fast_smoothing=fast_smoothing,
-                  fast_smoothing_min=fast_smoothing_min).estimate(points, indices)
+                  fast_smoothing=fast_smoothing, fast_smoothing_min=fast_smoothing_min,
+                  fast_seed_share=fast_seed_share).estimate(points, indices)
 
 
 def runtime_info() -> dict[str, object]:

@@ -268,10 +268,13 @@ def _check_pca_k(pca_k: Iterable[int]) -> list[int]:
 
 
 def model_label(engine: Engine) -> str:
-    """Table label of a model: ``hsurf (<hsurf.model_name>)``, else the file stem."""
+    """Table label of a model: ``hsurf (<hsurf.model_name>)``, else the file stem; with
+    ``, seed share S`` where fast mode blends in the seed head (`fast_seed_share`)."""
     name = engine.metadata.get("hsurf.model_name")
     if not name:
         name = engine.model_path.stem if engine.model_path is not None else "model"
+    if engine.mode == "fast" and engine.fast_seed_share > 0:
+        name += f", seed share {engine.fast_seed_share:g}"
     return f"hsurf ({name})"
 
 
@@ -430,6 +433,7 @@ def evaluate(
             "path": str(engine.model_path) if engine.model_path is not None else None,
             "patch_size": engine.patch_size,
             "mode": engine.mode,
+            "fast_seed_share": engine.fast_seed_share if engine.mode == "fast" else 0.0,
         }
     return Evaluation(folder, methods, entries, shapes, model, max_queries, seed)
 

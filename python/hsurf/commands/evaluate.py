@@ -7,7 +7,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
-from ._argtypes import non_negative_int, positive_int
+from ._argtypes import non_negative_int, positive_int, unit_share
 from ._mode import resolve_mode
 
 NAME = "eval"
@@ -33,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=DEFAULT_FAST_SMOOTHING_MIN, metavar="K",
                         help="fast mode's adaptive smoothing: smallest K (see hsurf normals; "
                              "0: a fixed K)")
+    parser.add_argument("--fast-seed-share", type=unit_share, default=0.0, metavar="S",
+                        help="in fast mode, blend each query's seed-head normal (one patch "
+                             "per query, per-point mode's) into fast mode's with this share "
+                             "(default 0: fast mode alone; 0.25 was best on the tuning split)")
     parser.add_argument("--pca-k", nargs="+", type=positive_int, default=[32, 64, 128], metavar="K",
                         help="PCA neighbourhood sizes shown beside the model (default: 32 64 128)")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON")
@@ -91,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
 
     engine = Engine(model=args.model, threads=args.threads, mode="per-point",
                     fast_smoothing=args.fast_smoothing,
-                    fast_smoothing_min=args.fast_smoothing_min)
+                    fast_smoothing_min=args.fast_smoothing_min,
+                    fast_seed_share=args.fast_seed_share)
     engine.mode = resolve_mode(args.mode, engine.has_fast_mode, args.quiet)
     if args.heatmap is not None:  # a shape too small fails now, not after the evaluation
         try:
