@@ -120,11 +120,12 @@ class Engine:
         fast_seed_share: 0 (default), or a share s in (0, 1]: in fast mode each estimated
             point also gets its own patch's seed-head normal (per-point mode's), and the
             result is the unit vector along (1 - s) fast + s seed. The two heads err
-            differently, so a blend is more accurate than either, at the cost of one patch
-            per estimated point (per-point mode's speed): meant for `indices` that are a small
-            part of the cloud, as in an evaluation on query points. On the query points of
-            48 tuning clouds (`bench/seed_blend.py --shapes 8`) s = 0.25 gave 5.61 degrees
-            against 5.69 for fast mode alone and 6.08 for per-point mode.
+            differently, so a blend is more accurate than either, at the cost of one more
+            patch per estimated point (on a whole cloud, per-point mode's speed): meant for
+            `indices` that are a small part of the cloud, as in an evaluation on query
+            points. On the query points of 48 tuning clouds (`bench/seed_blend.py --shapes
+            8`) s = 0.25 gave 5.61 degrees against 5.69 for fast mode alone and 6.08 for
+            per-point mode.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
