@@ -21,18 +21,11 @@ import time
 import numpy as np
 
 import hsurf
+from hsurf.engine import blend_normals
 from hsurf.metrics import angle_errors, rmse
 
 from _data import SHARED_DATA
 from _table import print_variant_table
-
-
-def blend(fast: np.ndarray, seed: np.ndarray, share: float) -> np.ndarray:
-    """(Q, 3) unit normals (1 - share) fast + share seed, the seed rows' signs aligned first."""
-    fast, seed = fast.astype(np.float64), seed.astype(np.float64)
-    seed = seed * np.where(np.sum(fast * seed, axis=1, keepdims=True) < 0, -1.0, 1.0)
-    mixed = (1.0 - share) * fast + share * seed
-    return mixed / np.linalg.norm(mixed, axis=1, keepdims=True)
 
 
 def main() -> None:
@@ -69,7 +62,7 @@ def main() -> None:
         seconds["per-point"] += time.perf_counter() - t1
         for share in args.shares:
             rows[f"share {share:g}"].setdefault(item.variant, []).append(
-                rmse(angle_errors(blend(fast_normals, seed_normals, share), truth)))
+                rmse(angle_errors(blend_normals(fast_normals, seed_normals, share), truth)))
         pca.setdefault(item.variant, []).append(
             rmse(angle_errors(hsurf.pca_normals(cloud, k=128, indices=queries), truth)))
     variants = [v for v in VARIANTS if v in pca]

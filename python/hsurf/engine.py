@@ -354,27 +354,17 @@ class Engine:
         queries: np.ndarray | None,
         progress: Callable[[int, int], None] | None,
     ) -> np.ndarray:
-        """Fast mode blended with per-point mode by `fast_seed_share` (see :class:`Engine`);
-        a row known to one of the two only takes that one's normal. Progress goes from 0 to
-        1,000 over both passes (fast mode's, then per-point mode's)."""
-        halves: list[Callable[[int, int], None] | None] = [None, None]
-        if progress is not None:
-            user_progress = progress
-            for half in (0, 1):
-                def report(done: int, total: int, half: int = half) -> None:
-                    user_progress(500 * half + (500 * done // total if total else 500), 1000)
-                halves[half] = report
-        fast = self._estimate_fast(cloud, queries, halves[0]).astype(np.float64)
-        seed = self._engine.estimate(cloud._native, queries, halves[1]).astype(np.float64)
-        seed *= np.where(np.sum(fast * seed, axis=1, keepdims=True) < 0, -1.0, 1.0)
-        share = self.fast_seed_share
-        fast_known = np.isfinite(fast).all(axis=1, keepdims=True)
-        seed_known = np.isfinite(seed).all(axis=1, keepdims=True)
-        mixed = np.where(fast_known & seed_known, (1.0 - share) * fast + share * seed,
-                         np.where(fast_known, fast, seed))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mixed /= np.linalg.norm(mixed, axis=1, keepdims=True)
-        return mixed.astype(np.float32)
+        """Fast mode blended with per-point mode by `fast_seed_share` (:func:`blend_normals`).
+        Progress goes from 0 to 1,000 over both passes (fast mode's, then per-point mode's)."""
+        def half(offset: int) -> Callable[[int, int], None] | None:
+            if progress is None:
+                return None
+            return lambda done, total: progress(offset + (500 * done // total if total else 500),
+                                                1000)
+
+        fast = self._estimate_fast(cloud, queries, half(0))
+        seed = self._engine.estimate(cloud._native, queries, half(500))
+        return blend_normals(fast, seed, self.fast_seed_share)
 
     def _estimate_fast(
         self,
@@ -418,6 +408,21 @@ class Engine:
                 f"patches must have shape (B, {self.patch_size}, 3), got {array.shape}"
             )
         return self._model.run(array)
+
+
+def blend_normals(fast: np.ndarray, seed: np.ndarray, share: float) -> np.ndarray:
+    """(Q, 3) float32 unit vectors along (1 - share) fast + share seed, for (Q, 3) fast-mode
+    and seed-head normals (any sign: each seed row is turned to its fast row first). A row
+    only one of the two knows (finite) takes that one; a row neither knows stays NaN."""
+    fast, seed = np.asarray(fast, dtype=np.float64), np.asarray(seed, dtype=np.float64)
+    seed = seed * np.where(np.sum(fast * seed, axis=1, keepdims=True) < 0, -1.0, 1.0)
+    fast_known = np.isfinite(fast).all(axis=1, keepdims=True)
+    seed_known = np.isfinite(seed).all(axis=1, keepdims=True)
+    mixed = np.where(fast_known & seed_known, (1.0 - share) * fast + share * seed,
+                     np.where(fast_known, fast, seed))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mixed /= np.linalg.norm(mixed, axis=1, keepdims=True)
+    return mixed.astype(np.float32)
 
 
 def estimate_normals(

@@ -116,8 +116,8 @@ def merge_weights_torch(points: torch.Tensor) -> torch.Tensor:
     """:func:`merge_weights` of (B, M, 3) patch points (sorted by distance to the seed) as a
     (B, M) tensor: exp(-2 (d / r)^2)."""
     d = torch.linalg.vector_norm(points, dim=-1)
-    r = d[:, -1:]
-    t = torch.where(r > 0, d / torch.where(r > 0, r, torch.ones_like(r)), torch.zeros_like(d))
+    r = d[:, -1:]  # the largest distance: where it is 0, so is every d, and t = 0
+    t = d / torch.where(r > 0, r, torch.ones_like(r))
     return torch.exp(-2.0 * t.square())
 
 
