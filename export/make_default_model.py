@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import hsurf
+from hsurf.commands._argtypes import unit_share
 from hsurf.engine import DEFAULT_FAST_COVERAGE as DEFAULT_COVERAGE
 from hsurf.engine import DEFAULT_FAST_SMOOTHING as DEFAULT_SMOOTHING
 from hsurf.metrics import angle_errors, rmse
@@ -39,6 +40,9 @@ from hsurf.training.train import (
 
 MODELS = Path(__file__).resolve().parents[1] / "python" / "hsurf" / "models"
 PCA_K = (32, 64, 128)
+#: fast_seed_share of the card's blended row: chosen on the tuning clouds, which are neither
+#: training nor validation data (bench/seed_blend.py --shapes 8; see the README).
+SEED_SHARE = 0.25
 
 
 def fast_row(coverage: int, smoothing: int) -> str:
@@ -48,9 +52,15 @@ def fast_row(coverage: int, smoothing: int) -> str:
             + (f" s{smoothing}" if smoothing != DEFAULT_SMOOTHING else ""))
 
 
+def indices_row(row: str, seed_share: float = 0.0) -> str:
+    """Row name of fast mode asked for the query points only (`indices`), optionally blended
+    with the seed head (`fast_seed_share`)."""
+    return f"{row} (indices)" + (f", seed share {seed_share:g}" if seed_share else "")
+
+
 def measure(model_path: Path, data_config: DataConfig, threads: int,
             fast_settings: tuple[tuple[int, int], ...] = ((DEFAULT_COVERAGE, DEFAULT_SMOOTHING),),
-            ) -> dict:
+            seed_share: float = SEED_SHARE) -> dict:
     """RMSE (degrees) per variant for the model and PCA at each k, on the same points.
 
     Two tables. ``rmse``: on the split's query points (`val_queries` per cloud), per-point mode,
@@ -58,13 +68,18 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
     cloud; with 1,000 times the points, its sampling noise is far smaller (on 100 queries a
     cloud's RMSE can hinge on 2 or 3 points near an edge). For each (coverage, smoothing) in
     `fast_settings` (with a model that has a point head), fast mode is run on every point of
-    each cloud, as a user would run it on a scene; per-point mode only on the queries.
+    each cloud, as a user would run it on a scene; per-point mode only on the queries. Fast
+    mode is also asked for the queries alone (``indices``, as ``hsurf eval`` asks), and so
+    again with the seed head blended in at `seed_share` (0: no such row); those rows are in
+    ``rmse`` only.
     """
     engine = hsurf.Engine(model_path, threads=threads)
     settings = tuple(fast_settings) if engine.has_fast_mode else ()
     at_queries: dict[str, dict[str, list[float]]] = {}
     every_point: dict[str, dict[str, list[float]]] = {}
-    seconds = {"hsurf": 0.0, **{fast_row(*c): 0.0 for c in settings}}
+    shares = (0.0, seed_share) if seed_share else (0.0,)
+    seconds = {"hsurf": 0.0, **{fast_row(*c): 0.0 for c in settings},
+               **{indices_row(fast_row(*c), s): 0.0 for c in settings for s in shares}}
     counts = dict.fromkeys(seconds, 0)
     sizes: list[int] = []
     start = time.perf_counter()
@@ -84,6 +99,14 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
             whole[row] = engine.estimate(cloud)
             seconds[row] += time.perf_counter() - t0
             counts[row] += len(cloud)
+            for share in shares:
+                engine.fast_seed_share = share
+                name = indices_row(row, share)
+                t0 = time.perf_counter()
+                queried[name] = engine.estimate(cloud, indices=item.queries)
+                seconds[name] += time.perf_counter() - t0
+                counts[name] += len(item.queries)
+            engine.fast_seed_share = 0.0
         sizes.append(len(cloud))
         for k in PCA_K:
             whole[f"PCA k={k}"] = hsurf.pca_normals(cloud, k=k)
@@ -99,6 +122,7 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
             "seconds": time.perf_counter() - start, "threads": threads,
             "machine": cpu_model_name(),
             "points_per_second": speed, "fast_settings": [list(c) for c in settings],
+            "seed_share": seed_share,
             "smoothing_fit": engine.fast_smoothing_fit,
             "queries_per_shape_and_variant": data_config.val_queries,
             "points_per_cloud": [min(sizes), max(sizes)]}
@@ -116,9 +140,10 @@ def _mean_per_variant(per_cloud: dict[str, dict[str, list[float]]]) -> dict:
 def print_table(results: dict) -> None:
     cols = [*VARIANTS, "average"]
     for key, title in (("rmse", "query points"), ("rmse_every_point", "every point")):
-        print(f"{title}:\n{'method':<16}" + "".join(f"{c:>12}" for c in cols))
+        width = max(16, *(len(method) + 2 for method in results[key]))
+        print(f"{title}:\n{'method':<{width}}" + "".join(f"{c:>12}" for c in cols))
         for method, row in results[key].items():
-            print(f"{method:<16}" + "".join(f"{row[c]:12.2f}" for c in cols))
+            print(f"{method:<{width}}" + "".join(f"{row[c]:12.2f}" for c in cols))
     for method, rate in results["points_per_second"].items():
         print(f"{method}: {rate:.0f} points/s with {results['threads']} thread(s)")
 
@@ -154,7 +179,7 @@ def _verdicts(table: dict) -> str:
         verdicts.append(
             f"- `{method}`: better than the best PCA in {len(wins)} of {len(cols)} columns"
             + (f" (not in: {', '.join(losses)})" if losses else "")
-            + f"; average / PCA(k=128) average = {row['average'] / pca128:.2f}.")
+            + f"; average / PCA(k=128) average = {row['average'] / pca128:.3f}.")
     return "\n".join(verdicts)
 
 
@@ -298,6 +323,18 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         fast_note += (f"Fast mode (`mode=\"fast\"`, `fast_coverage={coverage}`, "
                       f"`fast_smoothing={smoothing}`, run on every point of each cloud) minus "
                       f"per-point average: {diff:+.2f} degrees.\n")
+    indices_text = ""
+    if any(method.endswith("(indices)") for method in results["rmse"]):
+        indices_text = (" ` (indices)`: fast mode asked for the queries only (`indices`), as "
+                        "`hsurf eval` and `estimate_normals(points, indices=...)` ask at "
+                        "their defaults; its patches then cover those points alone.")
+    share = results.get("seed_share", 0.0)
+    if share and any(method.endswith(f"seed share {share:g}") for method in results["rmse"]):
+        indices_text += (f" `, seed share {share:g}`: the same with `fast_seed_share={share:g}` "
+                         "(`hsurf eval --fast-seed-share`), each query's fast-mode normal "
+                         "blended with its own patch's seed-head normal; the share was chosen "
+                         "on tuning clouds that are neither training nor validation data "
+                         "(`bench/seed_blend.py`).")
     return f"""# Model card: {meta['hsurf.model_name']}
 
 The default model shipped in `python/hsurf/models/default.onnx`, produced by
@@ -343,18 +380,21 @@ points near an edge, here on thousands.
 
 ### The split's {results['queries_per_shape_and_variant']} query points per cloud
 Per-point mode (too slow to run on every point: {results['points_per_second']['hsurf']:.0f}
-points/s) with fast mode and PCA at the same points:
+points/s) with fast mode and PCA at the same points. `hsurf fast` is read at the queries from
+the run on every point above;{indices_text}
 
 {_markdown_table(results['rmse'])}
 
 {_verdicts(results['rmse'])}
 
-Speed in this measurement ({results['threads']} thread(s){machine}): {rates}.
+Speed in this measurement ({results['threads']} thread(s){machine}; estimated points per
+second, so query points for the rows asked at the queries): {rates}.
 {fast_note}
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
 at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours (fit
-{results.get('smoothing_fit', 'constant')}), the `hsurf fast` row.
+{results.get('smoothing_fit', 'constant')}): the `hsurf fast` row on whole clouds, and the
+`hsurf fast (indices)` row where only the query points are asked for.
 """
 
 
@@ -414,6 +454,9 @@ def main() -> None:
     parser.add_argument("--fast-smoothing", type=int, nargs="+", default=[DEFAULT_SMOOTHING],
                         metavar="K", help="... and at each of these smoothings (default: "
                         f"{DEFAULT_SMOOTHING}, the engine's default; 0: none)")
+    parser.add_argument("--seed-share", type=unit_share, default=SEED_SHARE, metavar="S",
+                        help="fast_seed_share of the blended row at the query points (default: "
+                        f"{SEED_SHARE}; 0: no such row)")
     parser.add_argument("--card-only", action="store_true",
                         help="rewrite the model card of the shipped model from CHECKPOINT (the "
                         "one it was exported from) and the measurements already in "
@@ -431,7 +474,8 @@ def main() -> None:
                                             "data_dir": str(args.data.resolve())})
     settings = tuple((c, k) for c in args.fast_coverage for k in args.fast_smoothing)
     if args.measure_only:
-        print_table(measure(args.measure_only, data_config, args.threads, settings))
+        print_table(measure(args.measure_only, data_config, args.threads, settings,
+                            args.seed_share))
         return
     output = MODELS / "default.onnx"
     if args.card_only:
@@ -449,7 +493,7 @@ def main() -> None:
     name = args.name or f"hsurf-p{state['model_config']['patch_size']}-{state['patches_seen']}"
     print(export_checkpoint(args.checkpoint, output, data_dir=args.data, name=name,
                             weights=args.weights))
-    results = measure(output, data_config, args.threads, settings)
+    results = measure(output, data_config, args.threads, settings, args.seed_share)
     print_table(results)
     results["training_speed"] = training_speed((700, state["model_config"]["patch_size"]),
                                                args.threads,

@@ -69,7 +69,7 @@ def test_card_reports_the_validation_of_the_shipped_weights(card_module):
     # Time per machine, and what the checkpoint could not attribute.
     assert ("synthetic shapes from a generator and the real shapes cube100k (a share 0.25 "
             "of the training clouds); Gaussian noise of 0, 1.2 % of the bounding-box") in text
-    assert f"Speed in this measurement ({results['threads']} thread(s) of CPU Z)" in text
+    assert f"Speed in this measurement ({results['threads']} thread(s) of CPU Z;" in text
     assert "2.00 h: 1.50 h on CPU A, 2 threads; 0.50 h before the run recorded" in text
 
 
@@ -86,3 +86,21 @@ def test_tables_list_hsurf_rows_then_pca_by_k(card_module):
     rows = [line.split("|")[1].strip()
             for line in card_module._markdown_table(table).splitlines()[2:]]
     assert rows == ["hsurf", "hsurf fast", "PCA k=32", "PCA k=64", "PCA k=128"]
+
+
+def test_card_describes_the_rows_asked_at_the_query_points(card_module):
+    meta, state, results = _inputs("average", None)
+    plain = card_module.card_text(meta, state, {**results, "seed_share": 0.0})
+    assert "` (indices)`" not in plain and "seed share" not in plain
+    base = {**results["rmse"]["hsurf fast"]}
+    rows = {"hsurf fast (indices)": {k: v * 0.5 for k, v in base.items()},
+            "hsurf fast (indices), seed share 0.25": {k: v * 0.25 for k, v in base.items()}}
+    measured = {**results, "seed_share": 0.25, "rmse": {**results["rmse"], **rows}}
+    text = card_module.card_text(meta, state, measured)
+    assert "` (indices)`: fast mode asked for the queries only (`indices`)" in text
+    assert "`, seed share 0.25`: the same with `fast_seed_share=0.25`" in text
+    pca128 = results["rmse"]["PCA k=128"]["average"]
+    for name, row in rows.items():
+        assert f"| {name} | {row['clean']:.2f} |" in text
+        ratio = row["average"] / pca128
+        assert f"- `{name}`: " in text and f"average = {ratio:.3f}." in text
