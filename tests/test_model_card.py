@@ -90,12 +90,14 @@ def test_tables_list_hsurf_rows_then_pca_by_k(card_module):
 
 def test_card_describes_the_rows_asked_at_the_query_points(card_module):
     meta, state, results = _inputs("average", None)
-    plain = card_module.card_text(meta, state, {**results, "seed_share": 0.0})
-    assert "` (indices)`" not in plain and "seed share" not in plain
-    base = {**results["rmse"]["hsurf fast"]}
+    earlier = {method: row for method, row in results["rmse"].items()
+               if "(indices)" not in method}  # the rows of a card measured before them
+    plain = card_module.card_text(meta, state, {**results, "seed_share": 0.0, "rmse": earlier})
+    assert "` (indices)`" not in plain and "`, seed share" not in plain
+    base = {**earlier["hsurf fast"]}
     rows = {"hsurf fast (indices)": {k: v * 0.5 for k, v in base.items()},
             "hsurf fast (indices), seed share 0.25": {k: v * 0.25 for k, v in base.items()}}
-    measured = {**results, "seed_share": 0.25, "rmse": {**results["rmse"], **rows}}
+    measured = {**results, "seed_share": 0.25, "rmse": {**earlier, **rows}}
     text = card_module.card_text(meta, state, measured)
     assert "` (indices)`: fast mode asked for the queries only (`indices`)" in text
     assert "`, seed share 0.25`: the same with `fast_seed_share=0.25`" in text
