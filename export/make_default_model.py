@@ -124,6 +124,7 @@ def measure(model_path: Path, data_config: DataConfig, threads: int,
             "points_per_second": speed, "fast_settings": [list(c) for c in settings],
             "seed_share": seed_share,
             "smoothing_fit": engine.fast_smoothing_fit,
+            "smoothing_min": engine.fast_smoothing_min,
             "queries_per_shape_and_variant": data_config.val_queries,
             "points_per_cloud": [min(sizes), max(sizes)]}
 
@@ -323,6 +324,9 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
         fast_note += (f"Fast mode (`mode=\"fast\"`, `fast_coverage={coverage}`, "
                       f"`fast_smoothing={smoothing}`, run on every point of each cloud) minus "
                       f"per-point average: {diff:+.2f} degrees.\n")
+    smoothing_min = results.get("smoothing_min", 0)
+    adaptive = (f", adaptive from `fast_smoothing_min` = {smoothing_min}"
+                if 1 < smoothing_min < DEFAULT_SMOOTHING else "")
     indices_text = ""
     if any(method.endswith("(indices)") for method in results["rmse"]):
         indices_text = (" ` (indices)`: fast mode asked for the queries only (`indices`), as "
@@ -365,7 +369,7 @@ Why this configuration: {why} Training steps measured by this script (batch 32,
 ## Accuracy on the validation split (unoriented RMSE, degrees)
 Through the native engine (`hsurf`: per-point mode; `hsurf fast`: fast mode at the defaults
 `fast_coverage` = {DEFAULT_COVERAGE} and `fast_smoothing` = {DEFAULT_SMOOTHING}, fit
-{results.get('smoothing_fit', 'constant')}; ` cN`:
+{results.get('smoothing_fit', 'constant')}{adaptive}; ` cN`:
 `fast_coverage` = N; ` sK`: `fast_smoothing` = K, s0 without smoothing), PCA on the same
 points. Each figure is the mean over the split's shapes of each cloud's RMSE.
 
@@ -393,7 +397,7 @@ second, so query points for the rows asked at the queries): {rates}.
 The target is an average <= 0.62 x PCA(k=128)'s (the paper's ratio on PCPNet is
 10.11 / 16.25 = 0.62). The engine's default mode (`mode="auto"`) runs this model in fast mode
 at coverage {DEFAULT_COVERAGE} with smoothing over {DEFAULT_SMOOTHING} neighbours (fit
-{results.get('smoothing_fit', 'constant')}): the `hsurf fast` row on whole clouds, and the
+{results.get('smoothing_fit', 'constant')}{adaptive}): the `hsurf fast` row on whole clouds, and the
 `hsurf fast (indices)` row where only the query points are asked for.
 """
 

@@ -625,7 +625,7 @@ def test_info_prints_the_runtime_the_metadata_and_the_default_mode(tmp_path, mod
     assert run("info", "--model", head) == 0
     out = capsys.readouterr().out
     assert "default mode: fast" in out
-    assert "fast_smoothing 128, fast_smoothing_min 0)" in out
+    assert "fast_smoothing 128, fast_smoothing_min 16)" in out
 
 
 def test_info_on_the_default_model_cuts_long_values(capsys):

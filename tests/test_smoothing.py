@@ -220,7 +220,8 @@ def test_fast_mode_smooths_its_merged_normals(fast_model):
     points, _ = noisy_sphere(6000, seed=16, noise=0.02)
     cloud = hsurf.Cloud(points)
     merged = hsurf.Engine(fast_model, mode="fast", fast_smoothing=0, threads=2).estimate(cloud)
-    engine = hsurf.Engine(fast_model, mode="fast", fast_smoothing=32, threads=2)
+    engine = hsurf.Engine(fast_model, mode="fast", fast_smoothing=32, fast_smoothing_min=0,
+                          threads=2)  # a fixed k, as the reference smooths
     assert engine.fast_smoothing == 32 and engine.fast_smoothing_fit == "linear"
     everything = np.arange(len(points))
     for fit in ("constant", "linear"):

@@ -38,7 +38,7 @@ DEFAULT_FAST_SMOOTHING = 128
 MAX_FAST_SMOOTHING = 1024
 
 #: Default smallest k of fast mode's adaptive smoothing (see :class:`Engine`); 0: a fixed k.
-DEFAULT_FAST_SMOOTHING_MIN = 0
+DEFAULT_FAST_SMOOTHING_MIN = 16
 
 #: Angle scale of fast mode's smoothing, in units of 1 - |cos| (cpp/include/hsurf/smoothing.hpp).
 SMOOTHING_ANGLE_SCALE = 0.1
@@ -111,12 +111,12 @@ class Engine:
             linear fit of the neighbours' normals in the point's tangent plane, which stays
             unbiased on a curved surface where the neighbours lie mostly on one side (density
             changes, borders); "constant": their weighted mean.
-        fast_smoothing_min: 0 (default): every point is smoothed over `fast_smoothing`
-            neighbours. k_min > 1: each point's k is chosen between k_min and
-            `fast_smoothing` from its local noise (:func:`hsurf.local_noise`): k_min where the
-            points lie on a smooth surface, so fine detail is kept, `fast_smoothing` where
-            they scatter, so noise is averaged out (cpp/include/hsurf/smoothing.hpp). A value
-            >= `fast_smoothing` keeps k fixed.
+        fast_smoothing_min: k_min > 1 (default :data:`DEFAULT_FAST_SMOOTHING_MIN`, 16): each
+            point's k is chosen between k_min and `fast_smoothing` from its local noise
+            (:func:`hsurf.local_noise`): k_min where the points lie on a smooth surface, so
+            fine detail is kept, `fast_smoothing` where they scatter, so noise is averaged out
+            (cpp/include/hsurf/smoothing.hpp). 0, 1 or a value >= `fast_smoothing`: every
+            point is smoothed over `fast_smoothing` neighbours (a fixed k).
         fast_seed_share: 0 (default), or a share s in (0, 1]: in fast mode each estimated
             point also gets its own patch's seed-head normal (per-point mode's), and the
             result is the unit vector along (1 - s) fast + s seed. The two heads err

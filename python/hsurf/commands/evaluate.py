@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast-smoothing-min", type=non_negative_int,
                         default=DEFAULT_FAST_SMOOTHING_MIN, metavar="K",
                         help="fast mode's adaptive smoothing: smallest K (see hsurf normals; "
-                             "0: a fixed K)")
+                             f"default {DEFAULT_FAST_SMOOTHING_MIN}; 0: a fixed K)")
     parser.add_argument("--fast-seed-share", type=unit_share, default=0.0, metavar="S",
                         help="in fast mode, blend each query's seed-head normal (one patch "
                              "per query, per-point mode's) into fast mode's with this share "

@@ -121,7 +121,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fast mode: adaptive smoothing, each point's K chosen between this "
                              "and --fast-smoothing from its local noise: the smaller on smooth "
                              f"surfaces, where it keeps fine detail (default "
-                             f"{DEFAULT_FAST_SMOOTHING_MIN}: a fixed K)")
+                             f"{DEFAULT_FAST_SMOOTHING_MIN}; 0: a fixed K)")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bar and no summary")
     tiles = parser.add_argument_group(
