@@ -124,8 +124,8 @@ class Engine:
             patch per estimated point (on a whole cloud, per-point mode's speed): meant for
             `indices` that are a small part of the cloud, as in an evaluation on query
             points. On the query points of 48 tuning clouds (`bench/seed_blend.py --shapes
-            8`) s = 0.25 gave 5.61 degrees against 5.69 for fast mode alone and 6.08 for
-            per-point mode.
+            8`, smoothing then with a fixed k = 128) s = 0.25 gave 5.61 degrees against 5.69
+            for fast mode alone and 6.08 for per-point mode.
 
     Raises:
         InputError: an option out of range (threads in [1, 1024], positive batch size and
