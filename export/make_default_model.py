@@ -327,13 +327,14 @@ def card_text(meta: dict, state: dict, results: dict) -> str:
     smoothing_min = results.get("smoothing_min", 0)
     adaptive = (f", adaptive from `fast_smoothing_min` = {smoothing_min}"
                 if 1 < smoothing_min < DEFAULT_SMOOTHING else "")
+    rows = [fast_row(*setting) for setting in results.get("fast_settings", ())]
     indices_text = ""
-    if any(method.endswith("(indices)") for method in results["rmse"]):
+    if any(indices_row(row) in results["rmse"] for row in rows):
         indices_text = (" ` (indices)`: fast mode asked for the queries only (`indices`), as "
                         "`hsurf eval` and `estimate_normals(points, indices=...)` ask at "
                         "their defaults; its patches then cover those points alone.")
     share = results.get("seed_share", 0.0)
-    if share and any(method.endswith(f"seed share {share:g}") for method in results["rmse"]):
+    if share and any(indices_row(row, share) in results["rmse"] for row in rows):
         indices_text += (f" `, seed share {share:g}`: the same with `fast_seed_share={share:g}` "
                          "(`hsurf eval --fast-seed-share`), each query's fast-mode normal "
                          "blended with its own patch's seed-head normal; the share was chosen "
